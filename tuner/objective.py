@@ -1,0 +1,87 @@
+"""The lap cost J — the single implementation used by the simulator, the bridge and replay.
+
+J = w1·RMS(e_y) + w2·RMS(e_ψ) + w3·RMS(δ̈)   (Zhao et al., eq. (9)–(10)), default weights (1, 3, 0.03).
+
+δ̈ is the second difference of δ at the controller rate divided by dt². It is taken over the
+N−2 interior samples of the lap, while e_y and e_ψ are taken over all N samples. numpy only:
+``sim_ecu`` and the CAN side import this module, and it must not pull in torch.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+DEFAULT_WEIGHTS: tuple[float, float, float] = (1.0, 3.0, 0.03)
+
+
+@dataclass(frozen=True)
+class CostTerms:
+    """J and the three RMS terms it is made of (weights already applied only in ``cost``)."""
+
+    cost: float
+    e_y_rms: float
+    e_psi_rms: float
+    ddelta_rms: float
+
+
+def _rms(q: np.ndarray, axis: int = -1) -> np.ndarray:
+    return np.sqrt(np.mean(np.square(q), axis=axis))
+
+
+def second_difference(delta: np.ndarray, dt: float, axis: int = -1) -> np.ndarray:
+    """δ̈ by central second differences: (δ[k+1] − 2δ[k] + δ[k−1]) / dt²."""
+    d = np.asarray(delta, dtype=float)
+    d = np.moveaxis(d, axis, -1)
+    dd = (d[..., 2:] - 2.0 * d[..., 1:-1] + d[..., :-2]) / (dt * dt)
+    return np.moveaxis(dd, -1, axis)
+
+
+def cost_terms(
+    e_y: np.ndarray,
+    e_psi: np.ndarray,
+    delta: np.ndarray,
+    dt: float,
+    weights: tuple[float, float, float] = DEFAULT_WEIGHTS,
+) -> CostTerms:
+    """J with its RMS terms for one lap (1-D arrays sampled every ``dt`` seconds)."""
+    e_y = np.asarray(e_y, dtype=float)
+    e_psi = np.asarray(e_psi, dtype=float)
+    delta = np.asarray(delta, dtype=float)
+    if e_y.ndim != 1 or e_y.shape != e_psi.shape or e_y.shape != delta.shape:
+        raise ValueError("e_y, e_psi and delta must be 1-D arrays of equal length")
+    if e_y.size < 3:
+        raise ValueError("a lap needs at least 3 samples to form δ̈")
+    if not dt > 0:
+        raise ValueError("dt must be positive")
+    w1, w2, w3 = (float(w) for w in weights)
+    ey = float(_rms(e_y))
+    ep = float(_rms(e_psi))
+    dd = float(_rms(second_difference(delta, dt)))
+    return CostTerms(w1 * ey + w2 * ep + w3 * dd, ey, ep, dd)
+
+
+def lap_cost(
+    e_y: np.ndarray,
+    e_psi: np.ndarray,
+    delta: np.ndarray,
+    dt: float,
+    weights: tuple[float, float, float] = DEFAULT_WEIGHTS,
+) -> float:
+    """J for one lap: ``w1·RMS(e_y) + w2·RMS(e_ψ) + w3·RMS(δ̈)``."""
+    return cost_terms(e_y, e_psi, delta, dt, weights).cost
+
+
+def parse_weights(text: str) -> tuple[float, float, float]:
+    """Parse ``"w1,w2,w3"`` (command-line form); raises ValueError with a readable message."""
+    parts = [p.strip() for p in text.split(",")]
+    if len(parts) != 3:
+        raise ValueError(f"weights need three comma-separated numbers, got {text!r}")
+    try:
+        w = tuple(float(p) for p in parts)
+    except ValueError:
+        raise ValueError(f"weights must be numbers, got {text!r}") from None
+    if not all(np.isfinite(w)) or any(x < 0 for x in w):
+        raise ValueError(f"weights must be finite and non-negative, got {text!r}")
+    return w  # type: ignore[return-value]
