@@ -1,0 +1,46 @@
+"""`hil-tune` — the command line. Each subcommand lives in its own module under
+``hil_bridge/commands/`` and exposes ``register(subparsers)``; modules are discovered, so adding a
+command never touches this file. Command modules keep heavy imports (torch, textual) inside their
+run functions so that ``hil-tune --help`` and the CAN commands stay fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import pkgutil
+import sys
+
+from hil_bridge import commands
+from hil_bridge.errors import UserError
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="hil-tune",
+        description="Two-stage multi-fidelity Bayesian tuning of a lateral vehicle controller over CAN.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for info in sorted(pkgutil.iter_modules(commands.__path__), key=lambda m: m.name):
+        if info.name.startswith("_"):
+            continue
+        module = importlib.import_module(f"{commands.__name__}.{info.name}")
+        module.register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except UserError as exc:
+        print(f"hil-tune {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

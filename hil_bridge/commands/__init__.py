@@ -1,0 +1,1 @@
+"""Subcommands of ``hil-tune``; one module each, each with ``register(subparsers)``."""
