@@ -26,16 +26,14 @@ class CostTerms:
     ddelta_rms: float
 
 
-def _rms(q: np.ndarray, axis: int = -1) -> np.ndarray:
-    return np.sqrt(np.mean(np.square(q), axis=axis))
+def _rms(q: np.ndarray) -> float:
+    return float(np.sqrt(np.dot(q, q) / q.size))
 
 
-def second_difference(delta: np.ndarray, dt: float, axis: int = -1) -> np.ndarray:
-    """δ̈ by central second differences: (δ[k+1] − 2δ[k] + δ[k−1]) / dt²."""
+def second_difference(delta: np.ndarray, dt: float) -> np.ndarray:
+    """δ̈ by central second differences along the last axis: (δ[k+1] − 2δ[k] + δ[k−1]) / dt²."""
     d = np.asarray(delta, dtype=float)
-    d = np.moveaxis(d, axis, -1)
-    dd = (d[..., 2:] - 2.0 * d[..., 1:-1] + d[..., :-2]) / (dt * dt)
-    return np.moveaxis(dd, -1, axis)
+    return (d[..., 2:] - 2.0 * d[..., 1:-1] + d[..., :-2]) / (dt * dt)
 
 
 def cost_terms(
@@ -56,9 +54,9 @@ def cost_terms(
     if not dt > 0:
         raise ValueError("dt must be positive")
     w1, w2, w3 = (float(w) for w in weights)
-    ey = float(_rms(e_y))
-    ep = float(_rms(e_psi))
-    dd = float(_rms(second_difference(delta, dt)))
+    ey = _rms(e_y)
+    ep = _rms(e_psi)
+    dd = _rms(second_difference(delta, dt))
     return CostTerms(w1 * ey + w2 * ep + w3 * dd, ey, ep, dd)
 
 

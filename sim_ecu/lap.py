@@ -1,0 +1,358 @@
+"""Closed-loop lap simulation: planner → matcher → controllers → vehicle, at the controller rate.
+
+One implementation serves a batch of θ (numpy, :data:`~sim_ecu.xp.VEC`) and a single car (Python
+floats, :data:`~sim_ecu.xp.SCALAR`, ~10× faster at n = 1 and what the ECU steps in real time).
+
+- Controller at 100 Hz; the plant integrated by classic RK4 over each controller period with δ
+  and F_x held (zero-order hold, as on an ECU).
+- Flying start: the car starts on the start line (mid first straight) exactly on the path, at the
+  planned speed, so the lap measures tracking rather than launch.
+- A lap ends *completed* when the matched arc length reaches one lap length, or *failed* as soon as
+  the measured |e_y| exceeds ``fail_e_y`` (3 m) or the lap takes longer than ``max_time_factor``
+  × the planned lap time. A failed lap costs ``failure_cost`` (0.5 in the simulation studies).
+- J comes from :func:`tuner.objective.cost_terms` over the samples of the lap (k = 0 … N−1, taken
+  at the start of each controller period), from the *measured* e_y, e_ψ (what the ECU streams) and
+  the commanded δ.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim_ecu.controller import (
+    ControllerConfig,
+    LateralState,
+    SpeedState,
+    gains_from_theta,
+    lateral_initial,
+    lateral_step,
+    longitudinal_step,
+    validate_theta,
+)
+from sim_ecu.matcher import ReferenceTable, interpolate, match
+from sim_ecu.planner import plan_speed
+from sim_ecu.scenarios import NOMINAL, PlantEffects
+from sim_ecu.track import TrackSpec, default_track
+from sim_ecu.vehicle import VehicleParams, longitudinal_force, state_derivative
+from sim_ecu.xp import SCALAR, VEC
+from tuner.objective import DEFAULT_WEIGHTS, cost_terms
+
+FAIL_E_Y = 3.0
+TRACE_KEYS = ("t", "s", "x", "y", "v", "e_y", "e_psi", "delta")
+
+
+@dataclass(frozen=True)
+class LapSetup:
+    """Everything about a lap that is not the plant or θ: track, plan, controller settings."""
+
+    track: TrackSpec = TrackSpec()
+    grip_fraction: float = 0.80
+    control: ControllerConfig = ControllerConfig()
+    fail_e_y: float = FAIL_E_Y
+    max_time_factor: float = 1.5
+
+    def reference(self) -> ReferenceTable:
+        return _reference(self.track, self.grip_fraction)
+
+    def planned_lap_time(self) -> float:
+        return _plan(self.track, self.grip_fraction).lap_time
+
+
+_REF_CACHE: dict = {}
+
+
+def _plan(spec: TrackSpec, grip: float):
+    key = ("plan", spec, grip)
+    if key not in _REF_CACHE:
+        _REF_CACHE[key] = plan_speed(default_track(spec), NOMINAL, grip)
+    return _REF_CACHE[key]
+
+
+def _reference(spec: TrackSpec, grip: float) -> ReferenceTable:
+    key = ("ref", spec, grip)
+    if key not in _REF_CACHE:
+        _REF_CACHE[key] = ReferenceTable.build(default_track(spec), _plan(spec, grip))
+    return _REF_CACHE[key]
+
+
+def measurement_noise(effects: PlantEffects, n_steps: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Seeded first-order (AR(1)) noise on e_y and e_ψ with the configured std and correlation time.
+
+    The same realisation for every θ of a batch: the noise belongs to the "day on the track", so
+    a batch and single laps give identical results.
+    """
+    if effects.pos_noise == 0.0 and effects.heading_noise == 0.0:
+        z = np.zeros(n_steps)
+        return z, z
+    rng = np.random.default_rng(effects.noise_seed)
+    a = math.exp(-dt / effects.noise_tau)
+    w = rng.standard_normal((2, n_steps)) * math.sqrt(1.0 - a * a)
+    out = np.empty((2, n_steps))
+    out[:, 0] = rng.standard_normal(2)
+    for k in range(1, n_steps):
+        out[:, k] = a * out[:, k - 1] + w[:, k]
+    return out[0] * effects.pos_noise, out[1] * effects.heading_noise
+
+
+class ClosedLoop:
+    """Cars on the track under the tracking controller, stepped one controller period at a time.
+
+    ``theta`` is [n, 6] normalised; with ``scalar=True`` (n must be 1) the state is Python floats.
+    Call :meth:`step` repeatedly: it returns the sample of the current period (measured e_y, e_ψ,
+    the commanded δ, arc length, speed, position) and then advances the plant by one period.
+    """
+
+    def __init__(
+        self,
+        theta,
+        params: VehicleParams,
+        effects: PlantEffects = PlantEffects(),
+        setup: LapSetup = LapSetup(),
+        scalar: bool | None = None,
+    ) -> None:
+        theta = validate_theta(theta)
+        self.n = theta.shape[0]
+        self.scalar = (self.n == 1) if scalar is None else scalar
+        if self.scalar and self.n != 1:
+            raise ValueError("the scalar path steps exactly one car")
+        xp = self.xp = SCALAR if self.scalar else VEC
+        self.params, self.effects, self.setup = params, effects, setup
+        c = self.cfg = setup.control
+        self.ref = setup.reference()
+        self.max_steps = int(math.ceil(setup.planned_lap_time() * setup.max_time_factor / c.dt))
+        ny, npsi = measurement_noise(effects, self.max_steps + 1, c.dt)
+        self.noise_y = ny.tolist() if self.scalar else ny
+        self.noise_psi = npsi.tolist() if self.scalar else npsi
+        self.gains = gains_from_theta(theta, c.dt, self.scalar)
+        self.k = 0
+        # flying start on the path at the planned speed
+        tab = self.ref.table(xp)
+        one = 1.0 if self.scalar else np.ones(self.n)
+        v0 = tab["v"][0]
+        self.px, self.py, self.psi = tab["x"][0] * one, tab["y"][0] * one, tab["psi"][0] * one
+        self.vx, self.vy, self.w = v0 * one, 0.0 * one, v0 * tab["kappa"][0] * one
+        self.s = -v0 * c.dt * one  # so that the first match searches from s = 0
+        self.lat = lateral_initial(xp, 0.0 * one, tab["kappa"][0], v0, NOMINAL, one)
+        self.lon = SpeedState(0.0 * one)
+        self.delta_act = self.lat.delta_prev
+
+    def step(self):
+        """Sample k → ``(e_y, e_psi, delta, s, v, x, y)``, then integrate to k+1."""
+        xp, c, p, k = self.xp, self.cfg, self.params, self.k
+        s, e_y, e_psi, kappa, v_ref, a_ref = match(
+            xp, self.ref, self.px, self.py, self.psi, self.s + self.vx * c.dt
+        )
+        e_y = e_y + self.noise_y[k]
+        e_psi = e_psi + self.noise_psi[k]
+        (kappa_ff,) = interpolate(xp, self.ref, s + self.vx * c.preview, ("kappa",))
+        delta, self.lat = lateral_step(
+            xp, self.lat, e_y, e_psi, kappa_ff, self.vx, self.gains, c, NOMINAL
+        )
+        tau, self.lon = longitudinal_step(xp, self.lon, self.vx, v_ref, a_ref, c, NOMINAL)
+        sample = (e_y, e_psi, delta, s, self.vx, self.px, self.py)
+        self._advance(delta, longitudinal_force(xp, tau, self.vx, p))
+        self.s = s - self.vx * c.dt  # the next match searches from here + v·dt
+        self.k = k + 1
+        return sample
+
+    def _advance(self, delta_cmd, Fx) -> None:
+        xp, p, dt, eff = self.xp, self.params, self.cfg.dt, self.effects
+        if eff.actuator_lag > 0.0 or eff.actuator_rate is not None:
+            target = self.delta_act + (delta_cmd - self.delta_act) * (dt / (eff.actuator_lag + dt))
+            if eff.actuator_rate is not None:
+                r = eff.actuator_rate * dt
+                target = xp.clip(target, self.delta_act - r, self.delta_act + r)
+            delta = target
+        else:
+            delta = delta_cmd
+        self.delta_act = delta
+        sd, cd = xp.sin(delta), xp.cos(delta)
+        px, py, psi, vx, vy, w = self.px, self.py, self.psi, self.vx, self.vy, self.w
+        h = 0.5 * dt
+        k1 = state_derivative(xp, psi, vx, vy, w, delta, sd, cd, Fx, p)
+        k2 = state_derivative(xp, psi + h * k1[2], vx + h * k1[3], vy + h * k1[4], w + h * k1[5],
+                              delta, sd, cd, Fx, p)
+        k3 = state_derivative(xp, psi + h * k2[2], vx + h * k2[3], vy + h * k2[4], w + h * k2[5],
+                              delta, sd, cd, Fx, p)
+        k4 = state_derivative(xp, psi + dt * k3[2], vx + dt * k3[3], vy + dt * k3[4],
+                              w + dt * k3[5], delta, sd, cd, Fx, p)
+        f = dt / 6.0
+        self.px = px + f * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
+        self.py = py + f * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
+        self.psi = psi + f * (k1[2] + 2.0 * k2[2] + 2.0 * k3[2] + k4[2])
+        self.vx = vx + f * (k1[3] + 2.0 * k2[3] + 2.0 * k3[3] + k4[3])
+        self.vy = vy + f * (k1[4] + 2.0 * k2[4] + 2.0 * k3[4] + k4[4])
+        self.w = w + f * (k1[5] + 2.0 * k2[5] + 2.0 * k3[5] + k4[5])
+
+    def take(self, idx: np.ndarray) -> None:
+        """Keep only the cars ``idx`` (batch compaction once some laps have ended)."""
+        for name in ("px", "py", "psi", "vx", "vy", "w", "s", "delta_act"):
+            setattr(self, name, getattr(self, name)[idx])
+        self.lat = LateralState(*(a[idx] for a in self.lat))
+        self.lon = SpeedState(*(a[idx] for a in self.lon))
+        self.gains = type(self.gains)(*(a[idx] for a in self.gains))
+        self.n = len(idx)
+
+
+@dataclass
+class LapResults:
+    """Per-lap results of :func:`simulate_laps` (arrays of length n); traces on request."""
+
+    cost: np.ndarray
+    completed: np.ndarray
+    e_y_rms: np.ndarray
+    e_psi_rms: np.ndarray
+    ddelta_rms: np.ndarray
+    lap_time: np.ndarray
+    max_abs_e_y: np.ndarray
+    n_samples: np.ndarray
+    dt: float
+    traces: list[dict[str, np.ndarray]] | None = None
+
+    def row(self, i: int) -> dict:
+        """Lap i as plain Python values (the CLI's JSON)."""
+        return {
+            "cost": float(self.cost[i]),
+            "completed": bool(self.completed[i]),
+            "e_y_rms": float(self.e_y_rms[i]),
+            "e_psi_rms": float(self.e_psi_rms[i]),
+            "ddelta_rms": float(self.ddelta_rms[i]),
+            "lap_time": float(self.lap_time[i]),
+            "max_abs_e_y": float(self.max_abs_e_y[i]),
+            "n_samples": int(self.n_samples[i]),
+        }
+
+    def as_dict(self) -> dict[str, np.ndarray]:
+        keys = ("cost", "completed", "e_y_rms", "e_psi_rms", "ddelta_rms", "lap_time", "max_abs_e_y")
+        return {k: getattr(self, k) for k in keys}
+
+
+def simulate_laps(
+    theta,
+    params: VehicleParams = NOMINAL,
+    *,
+    effects: PlantEffects = PlantEffects(),
+    setup: LapSetup = LapSetup(),
+    failure_cost: float = 0.5,
+    weights: tuple[float, float, float] = DEFAULT_WEIGHTS,
+    traces: bool = False,
+    batch: int = 1024,
+) -> LapResults:
+    """One flying lap for every row of ``theta`` [n, 6] (normalised) on the plant ``params``.
+
+    Batches run vectorised (``batch`` cars at a time); a single θ runs on the scalar path. The
+    result is the same either way. A failed lap reports its RMS terms up to the failure but
+    ``cost = failure_cost``.
+    """
+    theta = validate_theta(theta)
+    n = theta.shape[0]
+    parts = []
+    for start in range(0, n, batch):
+        parts.append(_run(theta[start : start + batch], params, effects, setup, failure_cost, weights, traces))
+    out = LapResults(
+        *(np.concatenate([getattr(p, k) for p in parts]) for k in (
+            "cost", "completed", "e_y_rms", "e_psi_rms", "ddelta_rms", "lap_time", "max_abs_e_y",
+            "n_samples")),
+        dt=setup.control.dt,
+        traces=[t for p in parts for t in p.traces] if traces else None,
+    )
+    return out
+
+
+def _run(theta, params, effects, setup, failure_cost, weights, want_traces) -> LapResults:
+    loop = ClosedLoop(theta, params, effects, setup)
+    rec_keys = TRACE_KEYS[1:] if want_traces else ("e_y", "e_psi", "delta")
+    run = _run_scalar if loop.scalar else _run_batch
+    rec, n_samples, completed, lap_time = run(loop, rec_keys)
+    return _score(rec, n_samples, completed, lap_time, setup.control.dt, failure_cost, weights,
+                  want_traces)
+
+
+_COL = {"e_y": 0, "e_psi": 1, "delta": 2, "s": 3, "v": 4, "x": 5, "y": 6}  # step() sample order
+
+
+def _end_of_lap(k: int, s_now, s_prev, L: float, dt: float):
+    """Lap time when the matched arc length crossed L between samples k−1 and k."""
+    frac = np.clip((L - s_prev) / np.maximum(s_now - s_prev, 1e-9), 0.0, 1.0)
+    return (k - 1 + frac) * dt
+
+
+def _run_scalar(loop: ClosedLoop, rec_keys):
+    """One car on Python floats: the bookkeeping stays out of numpy too (it would dominate)."""
+    L, fail, dt = loop.ref.length, loop.setup.fail_e_y, loop.cfg.dt
+    cols = [_COL[k] for k in rec_keys]
+    rows: list[tuple] = []
+    s_prev, completed, lap_time = 0.0, False, float("nan")
+    for k in range(loop.max_steps + 1):
+        sample = loop.step()
+        rows.append(sample)
+        s_now = sample[3]
+        if s_now >= L:
+            completed, lap_time = True, float(_end_of_lap(k, s_now, s_prev, L, dt))
+            break
+        if abs(sample[0]) > fail or k == loop.max_steps:
+            lap_time = k * dt
+            break
+        s_prev = s_now
+    arr = np.array(rows)
+    rec = {key: arr[:, c, None] for key, c in zip(rec_keys, cols)}  # [step, 1]
+    return rec, np.array([k]), np.array([completed]), np.array([lap_time])
+
+
+def _run_batch(loop: ClosedLoop, rec_keys):
+    """Many cars on numpy; cars whose lap has ended are dropped from the arrays."""
+    n, L, fail, dt = loop.n, loop.ref.length, loop.setup.fail_e_y, loop.cfg.dt
+    # [step, car]: written one row per step; only rows 0 … n_samples (incl.) are ever read
+    rec = {k: np.empty((loop.max_steps + 1, n)) for k in rec_keys}
+    n_samples = np.zeros(n, dtype=int)
+    lap_time = np.full(n, np.nan)
+    completed = np.zeros(n, dtype=bool)
+    ids = np.arange(n)  # cars still running, in the loop's order
+    s_prev = np.zeros(n)  # arc length at the previous sample, aligned with ids
+    for k in range(loop.max_steps + 1):
+        sample = loop.step()
+        for key in rec_keys:
+            rec[key][k, ids] = sample[_COL[key]]
+        s_now = sample[3]
+        done = s_now >= L
+        finished = done | (np.abs(sample[0]) > fail)
+        if k == loop.max_steps:
+            finished[:] = True
+        if finished.any():
+            fin = ids[finished]
+            completed[ids[done]] = True
+            n_samples[fin] = k  # samples 0 … k−1 belong to the lap
+            lap_time[fin] = np.where(
+                done[finished], _end_of_lap(k, s_now[finished], s_prev[finished], L, dt), k * dt
+            )
+            keep = ~finished
+            if not keep.any():
+                break
+            ids, s_now = ids[keep], s_now[keep]
+            loop.take(np.flatnonzero(keep))
+        s_prev = s_now
+    return rec, n_samples, completed, lap_time
+
+
+def _score(rec, n_samples, completed, lap_time, dt, failure_cost, weights, want_traces) -> LapResults:
+    n = len(n_samples)
+    terms = np.full((4, n), np.nan)
+    max_e = np.full(n, np.nan)
+    traces = [] if want_traces else None
+    by_car = {k: np.ascontiguousarray(v.T) for k, v in rec.items()}  # rows contiguous per car
+    for i in range(n):
+        m = n_samples[i]
+        ey, ep, de = by_car["e_y"][i, :m], by_car["e_psi"][i, :m], by_car["delta"][i, :m]
+        if m >= 3:
+            t = cost_terms(ey, ep, de, dt, weights)
+            terms[:, i] = (t.cost, t.e_y_rms, t.e_psi_rms, t.ddelta_rms)
+        max_e[i] = float(np.max(np.abs(by_car["e_y"][i, : m + 1])))  # incl. a failing sample
+        if want_traces:
+            tr = {k: by_car[k][i, :m].copy() for k in by_car}
+            tr["t"] = np.arange(m) * dt
+            traces.append(tr)
+    cost = np.where(completed, terms[0], failure_cost)
+    return LapResults(cost, completed, terms[1], terms[2], terms[3], lap_time, max_e, n_samples, dt, traces)
