@@ -1,0 +1,78 @@
+"""Argument parsing shared by the subcommands: θ, scenario names, weights, output files."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from hil_bridge.errors import UserError
+
+
+def parse_theta(text: str) -> np.ndarray:
+    """``"t1,…,t6"`` → normalised θ [6]; UserError naming what is wrong."""
+    from sim_ecu.controller import THETA_TABLE, validate_theta
+
+    parts = [p for p in text.replace(" ", "").split(",") if p != ""]
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise UserError(f"--theta must be {len(THETA_TABLE)} comma-separated numbers, got {text!r}") from None
+    try:
+        return validate_theta(np.array(values))[0]
+    except ValueError as exc:
+        raise UserError(f"--theta {text!r}: {exc}") from None
+
+
+def check_scenario(name: str) -> str:
+    from sim_ecu.scenarios import get_scenario
+
+    try:
+        get_scenario(name)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    return name
+
+
+def parse_weights_arg(text: str | None) -> tuple[float, float, float] | None:
+    from tuner.objective import parse_weights
+
+    if text is None:
+        return None
+    try:
+        return parse_weights(text)
+    except ValueError as exc:
+        raise UserError(f"--weights: {exc}") from None
+
+
+def add_theta_arg(p: argparse.ArgumentParser, required: bool = True) -> None:
+    p.add_argument(
+        "--theta",
+        required=required,
+        metavar="t1,..,t6",
+        help="controller parameters, normalised to [0,1]: k_p,k_i,k_d,k_psi,t_d,t_out "
+        "(ranges: see `hil-tune sim --help`)",
+    )
+
+
+def theta_table_help() -> str:
+    from sim_ecu.controller import THETA_TABLE
+
+    rows = [f"  θ{i + 1} {t.name:6s} {t.low:g}…{t.high:g} {t.unit:10s} {t.meaning}"
+            for i, t in enumerate(THETA_TABLE)]
+    return "θ normalised [0,1] maps linearly to:\n" + "\n".join(rows)
+
+
+def writable_path(path: str, what: str) -> Path:
+    p = Path(path)
+    if p.parent and not p.parent.exists():
+        raise UserError(f"{what}: directory {str(p.parent)!r} does not exist")
+    return p
+
+
+def print_json(obj) -> None:
+    json.dump(obj, sys.stdout, indent=2, sort_keys=False)
+    sys.stdout.write("\n")

@@ -1,0 +1,44 @@
+"""Figures written to PNG (matplotlib, Agg backend — no display needed)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_lap(trace: dict[str, np.ndarray], path: str | Path, title: str = "") -> None:
+    """Driven path on the track, and e_y, e_ψ, δ over arc length."""
+    from sim_ecu.track import default_track
+
+    plt = _pyplot()
+    track = default_track()
+    fig = plt.figure(figsize=(11, 7))
+    ax0 = fig.add_subplot(2, 1, 1)
+    ax0.plot(track.x, track.y, color="0.7", lw=3, label="reference path")
+    ax0.plot(trace["x"], trace["y"], color="C0", lw=1, label="driven")
+    ax0.set_aspect("equal")
+    ax0.set_xlabel("x [m]")
+    ax0.set_ylabel("y [m]")
+    ax0.legend(loc="upper right")
+    ax0.set_title(title)
+    for i, (key, label) in enumerate(
+        (("e_y", "e_y [m]"), ("e_psi", "e_ψ [rad]"), ("delta", "δ [rad]"))
+    ):
+        ax = fig.add_subplot(2, 3, 4 + i)
+        ax.plot(trace["s"], trace[key], lw=0.8)
+        ax.set_xlabel("s [m]")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,118 @@
+"""Closed-loop laps: outcomes, batch/single equality, J from traces, scenarios."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from sim_ecu.controller import THETA_TABLE, to_normalised, to_physical, validate_theta
+from sim_ecu.lap import simulate_laps
+from sim_ecu.scenarios import NOMINAL, SCENARIOS, get_scenario, vehicle_params
+from tuner.objective import lap_cost
+
+MANUAL = [0.49, 0.42, 0.82, 0.73, 0.32, 0.28]  # the paper's manually tuned θ
+
+
+def test_a_good_theta_completes_the_lap():
+    r = simulate_laps([MANUAL])
+    assert r.completed[0]
+    assert 0.0 < r.cost[0] < 0.5  # below the failure cost, as in the paper
+    assert r.max_abs_e_y[0] < 1.0
+    assert 30.0 < r.lap_time[0] < 45.0
+
+
+def test_a_destabilising_theta_fails_with_the_failure_cost():
+    # stiff position loop, no heading damping, heavy output lag: oscillates off the track
+    bad = [1.0, 0.0, 0.0, 0.0, 1.0, 1.0]
+    r = simulate_laps([bad], failure_cost=0.5)
+    assert not r.completed[0]
+    assert r.cost[0] == 0.5
+    assert r.max_abs_e_y[0] > 3.0
+    assert r.lap_time[0] < 35.0  # ended early, at the 3 m limit
+    r2 = simulate_laps([bad], failure_cost=1.0)
+    assert r2.cost[0] == 1.0
+
+
+def test_batch_results_equal_single_results():
+    rng = np.random.default_rng(3)
+    thetas = np.vstack([MANUAL, [1.0, 0.0, 0.0, 0.0, 1.0, 1.0], rng.random((4, 6))])
+    batch = simulate_laps(thetas)
+    for i, th in enumerate(thetas):
+        single = simulate_laps([th])
+        for key in ("cost", "completed", "e_y_rms", "lap_time", "max_abs_e_y", "n_samples"):
+            a, b = getattr(batch, key)[i], getattr(single, key)[0]
+            if isinstance(a, (float, np.floating)) and np.isnan(a):
+                assert np.isnan(b)
+            else:
+                assert a == pytest.approx(b, rel=1e-12, abs=1e-12), key
+
+
+def test_cost_recomputed_from_traces_equals_the_reported_cost():
+    sc = get_scenario("test-vehicle")
+    r = simulate_laps([MANUAL], sc.params, effects=sc.effects, traces=True)
+    tr = r.traces[0]
+    assert set(tr) >= {"t", "s", "x", "y", "v", "e_y", "e_psi", "delta"}
+    assert len(tr["t"]) == r.n_samples[0]
+    assert lap_cost(tr["e_y"], tr["e_psi"], tr["delta"], r.dt) == pytest.approx(r.cost[0], rel=1e-12)
+    assert np.allclose(np.diff(tr["t"]), 0.01)
+
+
+def test_weights_change_the_cost_as_defined():
+    a = simulate_laps([MANUAL], weights=(1.0, 0.0, 0.0))
+    assert a.cost[0] == pytest.approx(a.e_y_rms[0])
+    b = simulate_laps([MANUAL], weights=(0.0, 0.0, 1.0))
+    assert b.cost[0] == pytest.approx(b.ddelta_rms[0])
+
+
+def test_scenarios_change_exactly_their_parameter():
+    expected = {
+        "study1": {"m": NOMINAL.m - 300},
+        "study2": {"lf": NOMINAL.lf - 0.1},
+        "study3": {"Df": NOMINAL.Df * 1.03, "Dr": NOMINAL.Dr * 1.03},
+        "D+1%": {"Df": NOMINAL.Df * 1.01, "Dr": NOMINAL.Dr * 1.01},
+        "D+5%": {"Df": NOMINAL.Df * 1.05, "Dr": NOMINAL.Dr * 1.05},
+        "D+10%": {"Df": NOMINAL.Df * 1.10, "Dr": NOMINAL.Dr * 1.10},
+        "nominal": {},
+    }
+    for name, changes in expected.items():
+        p = vehicle_params(name)
+        diff = {
+            f.name: getattr(p, f.name)
+            for f in dataclasses.fields(p)
+            if getattr(p, f.name) != getattr(NOMINAL, f.name)
+        }
+        assert diff.keys() == changes.keys(), name
+        for k, v in changes.items():
+            assert diff[k] == pytest.approx(v)
+        assert SCENARIOS[name].effects == get_scenario("nominal").effects  # no plant effects
+
+
+def test_test_vehicle_differs_from_the_model_and_is_seeded():
+    tv = get_scenario("test-vehicle")
+    assert tv.effects.actuator_lag > 0 and tv.effects.pos_noise > 0
+    assert tv.params != NOMINAL
+    a = simulate_laps([MANUAL], tv.params, effects=tv.effects)
+    b = simulate_laps([MANUAL], tv.params, effects=tv.effects)
+    assert a.cost[0] == b.cost[0]  # same seed, same "day"
+    nominal = simulate_laps([MANUAL])
+    assert a.cost[0] != pytest.approx(nominal.cost[0], rel=0.01)
+
+
+def test_unknown_scenario_is_a_clear_error():
+    with pytest.raises(ValueError, match="unknown scenario 'nope'.*nominal"):
+        get_scenario("nope")
+
+
+@pytest.mark.parametrize(
+    "bad, msg",
+    [([0.1] * 5, "6 values"), ([0.1] * 5 + [1.5], r"\[0, 1\]"), ([0.1] * 5 + [float("nan")], "NaN")],
+)
+def test_malformed_theta_is_refused(bad, msg):
+    with pytest.raises(ValueError, match=msg):
+        validate_theta(bad)
+
+
+def test_theta_table_maps_both_ways():
+    th = np.array(MANUAL)
+    assert to_normalised(to_physical(th)) == pytest.approx(th)
+    assert to_physical(np.zeros(6)) == pytest.approx([t.low for t in THETA_TABLE])
