@@ -18,7 +18,8 @@ floats, :data:`~sim_ecu.xp.SCALAR`, ~10× faster at n = 1 and what the ECU steps
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -263,10 +264,12 @@ def simulate_laps(
 
 
 def _run(theta, params, effects, setup, failure_cost, weights, want_traces) -> LapResults:
-    loop = ClosedLoop(theta, params, effects, setup)
     rec_keys = TRACE_KEYS[1:] if want_traces else ("e_y", "e_psi", "delta")
-    run = _run_scalar if loop.scalar else _run_batch
-    rec, n_samples, completed, lap_time = run(loop, rec_keys)
+    if theta.shape[0] == 1:
+        out = _run_scalar(SingleLap(theta, params, effects, setup), rec_keys)
+    else:
+        out = _run_batch(ClosedLoop(theta, params, effects, setup), rec_keys)
+    rec, n_samples, completed, lap_time = out
     return _score(rec, n_samples, completed, lap_time, setup.control.dt, failure_cost, weights,
                   want_traces)
 
@@ -280,26 +283,69 @@ def _end_of_lap(k: int, s_now, s_prev, L: float, dt: float):
     return (k - 1 + frac) * dt
 
 
-def _run_scalar(loop: ClosedLoop, rec_keys):
+class LapSample(NamedTuple):
+    """One controller sample of a lap, as the ECU streams it."""
+
+    k: int
+    e_y: float
+    e_psi: float
+    delta: float
+    s: float
+    v: float
+    x: float
+    y: float
+
+
+class SingleLap:
+    """One car's lap, sample by sample — what the ECU steps in real time, and what
+    :func:`simulate_laps` runs for a single θ (so both end a lap by the same rules).
+
+    :meth:`step` returns samples k = 0 … N−1 of the lap, plus the failing sample when the lap
+    fails, then ``None``; afterwards ``outcome`` is ``"completed"`` or ``"failed"``,
+    ``n_samples`` is N and ``lap_time`` is set.
+    """
+
+    def __init__(self, theta, params: VehicleParams, effects: PlantEffects = PlantEffects(),
+                 setup: LapSetup = LapSetup()) -> None:
+        self.loop = ClosedLoop(np.atleast_2d(theta), params, effects, setup, scalar=True)
+        self.length = self.loop.ref.length
+        self.outcome: str | None = None
+        self.n_samples = 0
+        self.lap_time = float("nan")
+        self._s_prev = 0.0
+
+    @property
+    def progress(self) -> float:
+        """Share of the lap driven so far, 0 … 1."""
+        return min(max(self._s_prev / self.length, 0.0), 1.0)
+
+    def step(self) -> LapSample | None:
+        if self.outcome is not None:
+            return None
+        loop = self.loop
+        k = loop.k
+        e_y, e_psi, delta, s, v, x, y = loop.step()
+        dt = loop.cfg.dt
+        if s >= self.length:
+            self.outcome, self.n_samples = "completed", k
+            self.lap_time = float(_end_of_lap(k, s, self._s_prev, self.length, dt))
+            return None
+        self._s_prev = s
+        if abs(e_y) > loop.setup.fail_e_y or k == loop.max_steps:
+            self.outcome, self.n_samples, self.lap_time = "failed", k, k * dt
+        return LapSample(k, e_y, e_psi, delta, s, v, x, y)
+
+
+def _run_scalar(lap: SingleLap, rec_keys):
     """One car on Python floats: the bookkeeping stays out of numpy too (it would dominate)."""
-    L, fail, dt = loop.ref.length, loop.setup.fail_e_y, loop.cfg.dt
-    cols = [_COL[k] for k in rec_keys]
-    rows: list[tuple] = []
-    s_prev, completed, lap_time = 0.0, False, float("nan")
-    for k in range(loop.max_steps + 1):
-        sample = loop.step()
+    rows = []
+    while (sample := lap.step()) is not None:
         rows.append(sample)
-        s_now = sample[3]
-        if s_now >= L:
-            completed, lap_time = True, float(_end_of_lap(k, s_now, s_prev, L, dt))
-            break
-        if abs(sample[0]) > fail or k == loop.max_steps:
-            lap_time = k * dt
-            break
-        s_prev = s_now
-    arr = np.array(rows)
+    cols = [_COL[k] + 1 for k in rec_keys]  # LapSample has k first
+    arr = np.array(rows, dtype=float).reshape(len(rows), len(LapSample._fields))
     rec = {key: arr[:, c, None] for key, c in zip(rec_keys, cols)}  # [step, 1]
-    return rec, np.array([k]), np.array([completed]), np.array([lap_time])
+    return (rec, np.array([lap.n_samples]), np.array([lap.outcome == "completed"]),
+            np.array([lap.lap_time]))
 
 
 def _run_batch(loop: ClosedLoop, rec_keys):

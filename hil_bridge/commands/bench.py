@@ -1,0 +1,98 @@
+"""`hil-tune bench …`: the benchmarks whose JSON results are committed under bench/results/."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from hil_bridge.cliargs import print_json
+from hil_bridge.errors import UserError
+
+RESULTS = Path("bench/results")
+
+PAPER_SCENARIOS = ("nominal", "study1", "study2", "study3", "D+1%", "D+5%", "D+10%")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("bench", help="run a benchmark and write its JSON result",
+                       description="Benchmarks (results go to bench/results/ by default).")
+    bsub = p.add_subparsers(dest="bench", metavar="BENCH", required=True)
+
+    s = bsub.add_parser("sim-speed", help="single-lap real-time factor and batch ms per lap")
+    s.add_argument("--batch", type=int, default=1024)
+    s.add_argument("--repeats", type=int, default=5)
+    _common(s, "sim_speed.json", run_sim_speed)
+
+    o = bsub.add_parser("optima", help="dense-search global optimum J* per scenario")
+    o.add_argument("--scenarios", default=",".join(PAPER_SCENARIOS + ("test-vehicle",)))
+    o.add_argument("--log2-n", type=int, default=16, help="Sobol points = 2^N (default 16)")
+    _common(o, "optima.json", run_optima)
+
+    from hil_bridge.commands import _bench_more
+
+    _bench_more.register(bsub, _common)
+
+
+def _common(p: argparse.ArgumentParser, default_out: str, func) -> None:
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.add_argument("--out", default=str(RESULTS / default_out),
+                   help=f"where to write the result (default bench/results/{default_out})")
+    p.set_defaults(func=func)
+
+
+def write_result(args: argparse.Namespace, result: dict) -> None:
+    out = Path(args.out)
+    if not out.parent.exists():
+        raise UserError(f"--out: directory {str(out.parent)!r} does not exist")
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    if args.json:
+        print_json(result)
+    else:
+        print(f"wrote {out}", file=sys.stderr)
+
+
+def run_sim_speed(args: argparse.Namespace) -> int:
+    from sim_ecu.bench_speed import sim_speed
+
+    result = sim_speed(batch=args.batch, repeats=args.repeats)
+    if not args.json:
+        print(f"single lap: {result['single_lap_ms_median']:.1f} ms, "
+              f"real-time factor {result['single_real_time_factor']:.0f}x; "
+              f"batch of {result['batch']}: {result['batch_ms_per_lap_median']:.2f} ms per lap")
+    write_result(args, result)
+    return 0
+
+
+def run_optima(args: argparse.Namespace) -> int:
+    from sim_ecu.optima import COMMAND, dense_optimum
+    from sim_ecu.scenarios import get_scenario
+
+    names = [n.strip() for n in args.scenarios.split(",") if n.strip()]
+    for n in names:
+        try:
+            get_scenario(n)
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+    result: dict = {}
+    for n in names:
+        print(f"[optima] {n}: {2 ** args.log2_n} Sobol laps + refinement …", file=sys.stderr, flush=True)
+        result[n] = dense_optimum(n, log2_n=args.log2_n,
+                                  progress=lambda m: print("  " + m, file=sys.stderr, flush=True))
+        result[n]["command"] = f"{COMMAND} --scenarios {n} --log2-n {args.log2_n}"
+    if not args.json:
+        print(optima_table(result))
+    write_result(args, result)
+    return 0
+
+
+def optima_table(result: dict) -> str:
+    """The optima as a table like the paper's Tab. 2."""
+    head = f"{'':14s}" + "".join(f"{'θ' + str(i + 1):>7s}" for i in range(6)) + f"{'J*':>9s}"
+    rows = [head, "-" * len(head)]
+    for name, r in result.items():
+        if name.startswith("_"):
+            continue
+        rows.append(f"{name:14s}" + "".join(f"{v:7.2f}" for v in r["theta"]) + f"{r['cost']:9.4f}")
+    return "\n".join(rows)

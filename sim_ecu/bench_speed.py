@@ -1,0 +1,51 @@
+"""Simulation speed: one lap on the scalar path (real-time factor), and a batch of θ (ms per lap).
+
+Both measured in one run on one core (numpy on this machine is single-threaded for these
+element-wise kernels); medians over ``repeats``. The batch is the well-behaved neighbourhood of the
+manual θ, so every lap runs to the end (failed laps stop early and would flatter the number).
+"""
+
+from __future__ import annotations
+
+import platform
+import statistics
+import time
+
+import numpy as np
+
+from sim_ecu.lap import simulate_laps
+
+MANUAL = np.array([0.49, 0.42, 0.82, 0.73, 0.32, 0.28])
+
+
+def sim_speed(batch: int = 1024, repeats: int = 5, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    thetas = np.clip(MANUAL + 0.03 * rng.standard_normal((batch, 6)), 0.0, 1.0)
+    simulate_laps(MANUAL[None, :])  # warm caches (track, plan)
+    single, lap_time = [], 0.0
+    for _ in range(max(repeats, 3) * 3):
+        t0 = time.perf_counter()
+        r = simulate_laps(MANUAL[None, :])
+        single.append(time.perf_counter() - t0)
+        lap_time = float(r.lap_time[0])
+    batch_s, completed = [], 0.0
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        rb = simulate_laps(thetas)
+        batch_s.append(time.perf_counter() - t0)
+        completed = float(np.mean(rb.completed))
+    single_med = statistics.median(single)
+    batch_med = statistics.median(batch_s)
+    return {
+        "single_lap_ms_median": single_med * 1e3,
+        "single_real_time_factor": lap_time / single_med,
+        "simulated_lap_time_s": lap_time,
+        "batch": batch,
+        "batch_s_median": batch_med,
+        "batch_ms_per_lap_median": batch_med / batch * 1e3,
+        "batch_completed_share": completed,
+        "batch_real_time_factor_per_core": lap_time * batch / batch_med,
+        "repeats": repeats,
+        "machine": f"{platform.machine()} {platform.python_implementation()} {platform.python_version()}",
+        "targets": {"single_real_time_factor_min": 1000, "batch_ms_per_lap_max": 2.0},
+    }
