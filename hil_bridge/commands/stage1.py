@@ -1,0 +1,57 @@
+"""`hil-tune stage1`: build the low-fidelity data set by BO on the simulation (IPV, then EI)."""
+
+from __future__ import annotations
+
+import argparse
+
+from hil_bridge.cliargs import check_scenario, print_json, writable_path
+from hil_bridge.errors import UserError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "stage1",
+        help="stage 1: BO on the simulation → LF data set file",
+        description="Stage 1 of the paper: an initial Sobol design, then IPV runs (learn the cost "
+        "globally), then EI runs (find the good regions), all on the closed-loop simulation.",
+    )
+    p.add_argument("--scenario", default="nominal", help="simulated plant (default: nominal)")
+    p.add_argument("--out", required=True, metavar="LF.json", help="LF data set file to write")
+    p.add_argument("--init", type=int, default=8, help="initial Sobol points (default 8)")
+    p.add_argument("--ipv", type=int, default=40, help="IPV runs (default 40)")
+    p.add_argument("--ei", type=int, default=40, help="EI runs (default 40)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--failure-cost", type=float, default=0.5)
+    p.add_argument("--json", action="store_true", help="print a summary as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil_bridge.objectives import sim_objective
+    from hil_bridge.progress import ProgressLine
+    from tuner.stage1 import run_stage1
+
+    scenario = check_scenario(args.scenario)
+    out = writable_path(args.out, "--out")
+    if min(args.ipv, args.ei) < 0 or args.init < 2:
+        raise UserError("--init must be ≥ 2 and --ipv/--ei ≥ 0")
+    bar = ProgressLine(args.init + args.ipv + args.ei, f"stage1 {scenario}")
+    best = [float("inf")]
+
+    def progress(i: int, n: int, rec: dict) -> None:
+        best[0] = min(best[0], float(rec.get("cost", float("inf"))))
+        bar.update(i, f"best J {best[0]:.4f}")
+
+    lf = run_stage1(sim_objective(scenario, args.failure_cost), n_init=args.init, n_ipv=args.ipv,
+                    n_ei=args.ei, seed=args.seed, scenario=scenario, progress=progress)
+    lf.save(out)
+    theta, cost = lf.best()
+    summary = {"out": str(out), "scenario": scenario, "n": len(lf), "seed": args.seed,
+               "best_cost": float(cost), "best_theta": [float(v) for v in theta],
+               "completed_share": float(lf.completed.mean())}
+    if args.json:
+        print_json(summary)
+    else:
+        print(f"wrote {out}: {len(lf)} runs on {scenario}, best J = {cost:.5f} at θ = "
+              + ",".join(f"{v:.3f}" for v in theta))
+    return 0

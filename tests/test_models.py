@@ -1,0 +1,166 @@
+"""GP models: AR1 against its closed form, ρ recovery, accuracy vs SFGP, NARGP uncertainty."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from scipy.stats import qmc
+
+from tuner.models import fit_model
+from tuner.models.ar1 import AR1GP
+from tuner.testfunctions import BOREHOLE, CURRIN, FORRESTER, PARK
+
+torch.set_num_threads(1)
+
+
+def _matern52(A: np.ndarray, B: np.ndarray, ls: np.ndarray, var: float) -> np.ndarray:
+    r = np.sqrt((((A[:, None, :] - B[None, :, :]) / ls) ** 2).sum(-1))
+    return var * (1 + np.sqrt(5) * r + 5 * r**2 / 3) * np.exp(-np.sqrt(5) * r)
+
+
+def test_ar1_posterior_equals_closed_form_for_fixed_hyperparameters() -> None:
+    rng = np.random.default_rng(3)
+    X_lf, X_hf, X_star = rng.random((5, 2)), rng.random((3, 2)), rng.random((4, 2))
+    Y_lf, Y_hf = rng.normal(size=5) * 2 + 1, rng.normal(size=3) * 3 - 2
+    ls = np.array([[0.3, 0.7], [0.5, 0.2]])  # rows: LF kernel, δ kernel
+    out_lf, out_d, rho, noise, consts = (
+        1.3,
+        0.4,
+        -0.7,
+        np.array([1e-4, 5e-5]),
+        np.array([0.2, -0.3]),
+    )
+
+    model = AR1GP(
+        torch.tensor(X_lf),
+        torch.tensor(Y_lf)[:, None],
+        torch.tensor(X_hf),
+        torch.tensor(Y_hf)[:, None],
+    )
+    model.covar_module.lengthscales = torch.tensor(ls)
+    model.covar_module.outputscales = torch.tensor([out_lf, out_d])
+    model.covar_module.rho.data.fill_(rho)
+    model.likelihood.noise_covar.noise = torch.tensor(noise)
+    model.mean_module.constants.data = torch.tensor(consts)
+    model.eval()
+    with torch.no_grad():
+        post = model.posterior(torch.tensor(X_star))
+        mean, cov = post.mean.squeeze(-1).numpy(), post.distribution.covariance_matrix.numpy()
+
+    # Closed form on the pooled-standardised scale, then back to original units.
+    y_all = np.concatenate([Y_lf, Y_hf])
+    centre, scale = y_all.mean(), y_all.std(ddof=1)
+    y = (y_all - centre) / scale
+    kl = lambda a, b: _matern52(a, b, ls[0], out_lf)
+    kd = lambda a, b: _matern52(a, b, ls[1], out_d)
+    K = np.block(
+        [
+            [kl(X_lf, X_lf) + noise[0] * np.eye(5), rho * kl(X_lf, X_hf)],
+            [rho * kl(X_hf, X_lf), rho**2 * kl(X_hf, X_hf) + kd(X_hf, X_hf) + noise[1] * np.eye(3)],
+        ]
+    )
+    m = np.concatenate([np.full(5, consts[0]), np.full(3, consts[1])])
+    k_star = np.hstack([rho * kl(X_star, X_lf), rho**2 * kl(X_star, X_hf) + kd(X_star, X_hf)])
+    prior = rho**2 * kl(X_star, X_star) + kd(X_star, X_star)
+    mean_ref = consts[1] + k_star @ np.linalg.solve(K, y - m)
+    cov_ref = prior - k_star @ np.linalg.solve(K, k_star.T)
+
+    np.testing.assert_allclose(mean, centre + scale * mean_ref, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(cov, scale**2 * cov_ref, rtol=1e-6, atol=1e-9)
+
+
+def test_ar1_recovers_rho_two_on_forrester() -> None:
+    # With A = 0.5 the HF is 2·LF − 20(x − 0.5) + 10: exactly AR1 with ρ = 2 and a linear δ.
+    X_lf = np.linspace(0, 1, 20)[:, None]
+    X_hf = np.linspace(0.03, 0.97, 8)[:, None]  # not nested in the LF design
+    model = fit_model("ar1", X_lf, FORRESTER.low(X_lf), X_hf, FORRESTER.high(X_hf), seed=0)
+    assert model.rho == pytest.approx(2.0, abs=0.15)
+
+
+@pytest.mark.filterwarnings("ignore:The balance properties:UserWarning")
+@pytest.mark.parametrize(
+    ("function", "n_lf", "n_hf"), [(CURRIN, 12, 5), (PARK, 30, 5), (BOREHOLE, 60, 5)]
+)
+def test_ar1_predicts_held_out_hf_better_than_sfgp(function, n_lf: int, n_hf: int) -> None:
+    d = function.d
+    X_lf = qmc.Sobol(d, scramble=True, seed=1).random(n_lf)
+    X_hf = qmc.Sobol(d, scramble=True, seed=2).random(n_hf)
+    X_test = np.random.default_rng(3).random((200, d))
+    y_test = function.high(X_test)
+    rmse = {}
+    for kind in ("sfgp", "ar1"):
+        model = fit_model(kind, X_lf, function.low(X_lf), X_hf, function.high(X_hf), seed=0)
+        with torch.no_grad():
+            pred = model.posterior(torch.tensor(X_test)).mean.squeeze(-1).numpy()
+        rmse[kind] = float(np.sqrt(np.mean((pred - y_test) ** 2)))
+    assert rmse["ar1"] < rmse["sfgp"], rmse
+
+
+def test_nargp_variance_grows_where_lf_data_are_missing() -> None:
+    X_hf = np.array([0.0, 0.2, 0.45, 0.75, 1.0])[:, None]
+    dense = np.linspace(0, 1, 25)[:, None]
+    sparse = dense[(dense[:, 0] < 0.5) | (dense[:, 0] > 0.98)]  # no LF data around x = 0.75
+    x = torch.tensor([[0.75]], dtype=torch.float64)
+    variances = []
+    for X_lf in (dense, sparse):
+        model = fit_model("nargp", X_lf, FORRESTER.low(X_lf), X_hf, FORRESTER.high(X_hf), seed=0)
+        with torch.no_grad():
+            variances.append(float(model.posterior(x).variance))
+    # At an HF point the HF GP alone is nearly certain; only the propagated LF uncertainty
+    # can make the prediction uncertain there.
+    assert variances[1] > 10 * variances[0], variances
+
+
+def test_models_return_hf_posterior_in_original_units_with_q_batches() -> None:
+    X_lf = np.linspace(0, 1, 15)[:, None]
+    X_hf = np.linspace(0, 1, 6)[:, None]
+    X = torch.tensor([[[0.1], [0.5]], [[0.3], [0.9]]], dtype=torch.float64)  # [b=2, q=2, d=1]
+    for kind in ("sfgp", "ar1", "nargp"):
+        model = fit_model(kind, X_lf, FORRESTER.low(X_lf), X_hf, FORRESTER.high(X_hf), seed=0)
+        with torch.no_grad():
+            post = model.posterior(X)
+        assert post.mean.shape == (2, 2, 1)
+        # at an HF training point the posterior mean is the HF value, not the LF or a scaled one
+        with torch.no_grad():
+            at_train = float(model.posterior(torch.tensor([[0.6]], dtype=torch.float64)).mean)
+        assert at_train == pytest.approx(float(FORRESTER.high(np.array([[0.6]]))[0]), abs=0.05)
+
+
+@pytest.mark.parametrize(
+    ("kind", "X_hf", "message"),
+    [
+        ("gp", np.array([[0.5]]), "unknown model kind"),
+        ("ar1", np.zeros((0, 1)), "at least one LF and one HF"),
+        ("sfgp", np.array([[1.5]]), r"\[0, 1\]"),
+    ],
+)
+def test_fit_model_rejects_bad_requests_with_a_clear_message(kind, X_hf, message) -> None:
+    X_lf = np.linspace(0, 1, 5)[:, None]
+    with pytest.raises(ValueError, match=message):
+        fit_model(kind, X_lf, FORRESTER.low(X_lf), X_hf, np.ones(len(X_hf)))
+
+
+def test_forrester_and_park_match_known_values() -> None:
+    # Forrester's global minimum f(0.75725) = −6.02074 (Forrester et al. 2008).
+    assert float(FORRESTER.high(np.array([[0.75725]]))[0]) == pytest.approx(-6.02074, abs=1e-4)
+    # Park's stable form is finite at the x1 = 0 edge and equals the textbook form inside.
+    x = np.array([[0.3, 0.6, 0.8, 0.2]])
+    x1, x2, x3, x4 = x[0]
+    textbook = x1 / 2 * (np.sqrt(1 + (x2 + x3**2) * x4 / x1**2) - 1) + (x1 + 3 * x4) * np.exp(
+        1 + np.sin(x3)
+    )
+    assert float(PARK.high(x)[0]) == pytest.approx(textbook, rel=1e-12)
+    assert np.isfinite(PARK.high(np.array([[0.0, 0.5, 0.5, 0.5]]))).all()
+
+
+def test_noise_variance_stays_in_its_configurable_box() -> None:
+    rng = np.random.default_rng(4)
+    X_lf, X_hf = rng.random((20, 2)), rng.random((8, 2))
+    noisy = lambda X: ((X - 0.5) ** 2).sum(-1) + 0.3 * rng.normal(size=len(X))
+    Y_lf, Y_hf = noisy(X_lf), noisy(X_hf)
+    sfgp = fit_model("sfgp", X_lf, Y_lf, X_hf, Y_hf, seed=0, noise_bounds=(1e-3, 1e-2))
+    assert 1e-3 <= float(sfgp.likelihood.noise) <= 1e-2
+    ar1 = fit_model("ar1", X_lf, Y_lf, X_hf, Y_hf, seed=0)  # default box [1e-5, 2e-4]
+    noise = ar1.likelihood.noise_covar.noise.detach().numpy()
+    assert noise.shape == (2,) and np.all((noise >= 1e-5) & (noise <= 2e-4))

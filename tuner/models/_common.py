@@ -1,0 +1,175 @@
+"""Pieces every GP model of the tuner shares: data checks, priors, kernels, a multi-restart fit.
+
+One place for the modelling conventions of Zhao et al. (Sec. IV): Matérn-5/2 kernels with ARD,
+a Gamma(3, 6) prior on lengthscales (shape 3, rate 6: mean 0.5, mode 1/3 on the [0,1] inputs),
+outputs standardised to zero mean / unit variance, and a Gaussian noise variance boxed into
+[1e-5, 2e-4]. The noise box applies on the STANDARDISED output scale (the scale the GP is fitted
+on), so it is a relative noise level: 2e-4 means a noise std of ~1.4 % of the output std.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+from collections.abc import Callable
+
+import numpy as np
+import torch
+from botorch.optim.fit import fit_gpytorch_mll_scipy
+from gpytorch.constraints import Interval
+from gpytorch.kernels import MaternKernel, ScaleKernel
+from gpytorch.mlls import ExactMarginalLogLikelihood
+from gpytorch.priors import GammaPrior
+from torch import Tensor
+
+DTYPE = torch.float64
+LENGTHSCALE_PRIOR = (3.0, 6.0)  # Gamma(concentration, rate), as in the paper
+NOISE_BOUNDS = (1e-5, 2e-4)  # noise variance on the standardised output scale
+DEFAULT_MAXITER = 200
+SCREEN_MAXITER = 10  # iterations each restart gets before the best one is polished
+# L-BFGS-B relative-reduction tolerance. scipy's default (2.2e-9) spends half of the iterations
+# on changes below 1e-5 nats per point; 1e-7 gives the same optimum to ~5 digits (measured).
+FTOL = 1e-7
+
+
+def as_inputs(X: np.ndarray | Tensor, name: str, d: int | None = None) -> Tensor:
+    """X as a float64 tensor [n, d] with values in [0, 1]; a clear ValueError otherwise."""
+    t = torch.as_tensor(np.asarray(X, dtype=np.float64) if not torch.is_tensor(X) else X)
+    t = t.to(DTYPE)
+    if t.dim() == 1 and t.numel() == 0:
+        t = t.reshape(0, d or 0)
+    if t.dim() != 2:
+        raise ValueError(f"{name} must be a 2-D array [n, d], got shape {tuple(t.shape)}")
+    if d is not None and t.shape[0] > 0 and t.shape[1] != d:
+        raise ValueError(f"{name} has {t.shape[1]} columns, expected d={d}")
+    if not torch.isfinite(t).all():
+        raise ValueError(f"{name} contains NaN or inf")
+    if t.numel() and (t.min() < 0.0 or t.max() > 1.0):
+        raise ValueError(f"{name} must lie in [0, 1]^d (inputs are normalised parameters)")
+    return t
+
+
+def as_targets(Y: np.ndarray | Tensor, name: str, n: int) -> Tensor:
+    """Y as a float64 tensor [n, 1] (accepts [n] or [n, 1]); a clear ValueError otherwise."""
+    t = torch.as_tensor(np.asarray(Y, dtype=np.float64) if not torch.is_tensor(Y) else Y)
+    t = t.to(DTYPE).reshape(-1, 1) if t.dim() <= 1 or t.shape[-1] == 1 else t
+    if t.dim() != 2 or t.shape[1] != 1:
+        raise ValueError(f"{name} must have shape [n] or [n, 1], got {tuple(t.shape)}")
+    if t.shape[0] != n:
+        raise ValueError(f"{name} has {t.shape[0]} values but its inputs have {n} rows")
+    if not torch.isfinite(t).all():
+        raise ValueError(f"{name} contains NaN or inf")
+    return t
+
+
+def matern_ard(
+    d: int,
+    *,
+    active_dims: tuple[int, ...] | None = None,
+    lengthscale_prior: tuple[float, float] | None = LENGTHSCALE_PRIOR,
+) -> MaternKernel:
+    """Matérn-5/2 with one lengthscale per input, initialised at the prior's mode."""
+    prior = GammaPrior(*lengthscale_prior) if lengthscale_prior else None
+    k = MaternKernel(nu=2.5, ard_num_dims=d, active_dims=active_dims, lengthscale_prior=prior)
+    if lengthscale_prior:
+        a, b = lengthscale_prior
+        k.lengthscale = max((a - 1.0) / b, 0.1)
+    return k.to(DTYPE)
+
+
+def scaled(kernel: MaternKernel, outputscale: float = 1.0) -> ScaleKernel:
+    """A signal variance on top of ``kernel`` (the base kernel keeps its own lengthscales)."""
+    k = ScaleKernel(kernel).to(DTYPE)
+    k.outputscale = outputscale
+    return k
+
+
+def noise_interval(bounds: tuple[float, float]) -> Interval:
+    """Box constraint for a noise variance; the initial value is the box's geometric middle."""
+    lo, hi = bounds
+    if not 0.0 < lo < hi:
+        raise ValueError(f"noise bounds must satisfy 0 < low < high, got {bounds}")
+    return Interval(lo, hi, initial_value=math.sqrt(lo * hi))
+
+
+def negative_mll(mll: ExactMarginalLogLikelihood) -> float:
+    """-log evidence per data point (incl. priors) at the current hyperparameters."""
+    model = mll.model
+    model.train()
+    with torch.no_grad():
+        out = model(*model.train_inputs)
+        inputs = [model.transform_inputs(X=x) for x in model.train_inputs]
+        value = -mll(out, model.train_targets, *inputs).item()
+    return value if math.isfinite(value) else math.inf
+
+
+def fit_with_restarts(
+    model: torch.nn.Module,
+    perturb: Callable[[torch.Generator], None],
+    *,
+    restarts: int,
+    seed: int | None,
+    maxiter: int = DEFAULT_MAXITER,
+    screen_maxiter: int = SCREEN_MAXITER,
+) -> float:
+    """Maximise the marginal likelihood (MAP with the priors) from several starts, keep the best.
+
+    Start 0 is the model's own initialisation (prior modes); each further start calls
+    ``perturb(generator)`` on a fresh copy of it. Cheap schedule: every start gets
+    ``screen_maxiter`` L-BFGS-B iterations, then only the best is polished to convergence —
+    restarts exist to escape bad basins, which shows within a few iterations, and a full fit
+    per start would multiply the proposal time. Returns the best -log evidence per data point.
+    """
+    gen = torch.Generator().manual_seed(0 if seed is None else int(seed))
+    mll = ExactMarginalLogLikelihood(model.likelihood, model)
+    init_state = copy.deepcopy(model.state_dict())
+    n_starts = max(1, restarts)
+    best_state, best_loss = None, math.inf
+    for start in range(n_starts):
+        model.load_state_dict(init_state)
+        if start > 0:
+            perturb(gen)
+        loss = _run_lbfgs(mll, maxiter if n_starts == 1 else screen_maxiter)
+        if loss < best_loss:
+            best_loss, best_state = loss, copy.deepcopy(model.state_dict())
+    if best_state is None:
+        raise RuntimeError("GP hyperparameter fit failed from every start (degenerate data?)")
+    model.load_state_dict(best_state)
+    if n_starts > 1:
+        polished = _run_lbfgs(mll, maxiter)
+        if polished <= best_loss:
+            best_loss = polished
+        else:  # polishing failed numerically: keep the screened optimum
+            model.load_state_dict(best_state)
+    model.eval()
+    return best_loss
+
+
+def _run_lbfgs(mll: ExactMarginalLogLikelihood, maxiter: int) -> float:
+    """One L-BFGS-B run from the current hyperparameters; inf if it fails numerically."""
+    mll.train()
+    try:
+        fit_gpytorch_mll_scipy(mll, options={"maxiter": maxiter, "ftol": FTOL})
+    except Exception:  # noqa: BLE001 - e.g. a non-PD matrix from a bad start: just a bad start
+        return math.inf
+    return negative_mll(mll)
+
+
+def sample_gamma(params: tuple[float, float], shape: torch.Size, gen: torch.Generator) -> Tensor:
+    """Draws from Gamma(shape a, rate b) with integer a (a sum of a exponentials) using ``gen``.
+
+    torch's own Gamma sampler cannot take a generator, and restarts must be reproducible.
+    Draws are clipped to [0.05, 3] so a restart never starts from a degenerate lengthscale.
+    """
+    a, b = params
+    if not float(a).is_integer():
+        raise ValueError(f"sample_gamma needs an integer shape parameter, got {a}")
+    u = torch.rand(*shape, int(a), generator=gen, dtype=DTYPE)
+    return (-torch.log(u).sum(-1) / b).clamp(0.05, 3.0)
+
+
+def sample_lengthscales(kernel: MaternKernel, gen: torch.Generator) -> None:
+    """New lengthscales for a restart, drawn from the kernel's Gamma prior."""
+    prior = kernel.lengthscale_prior
+    params = (prior.concentration.item(), prior.rate.item())
+    kernel.lengthscale = sample_gamma(params, kernel.lengthscale.shape, gen)

@@ -1,0 +1,158 @@
+"""NARGP (Perdikaris et al. 2017): nonlinear auto-regressive two-fidelity GP.
+
+    g_H(x) = z(g_L(x)) + δ(x),   modelled as ONE GP on [x, g_L(x)] with
+    k([x, f], [x', f']) = k_ρ(x, x')·k_f(f, f') + k_δ(x, x')
+
+Fit in two steps, as in the paper: the LF GP (an SFGP on the LF data), then the HF GP on
+[x_hf, μ_L(x_hf)]. The f-feature is min–max scaled by the LF training outputs so that it lives on
+~[0, 1] like the parameters and the same Gamma(3, 6) lengthscale prior means the same thing for
+all columns. All kernels are Matérn-5/2 (ARD on x) as the paper's implementation.
+
+Prediction propagates LF uncertainty: f_s = μ_L(x) + σ_L(x)·z_s with FIXED quasi-random normal
+draws z_s (scrambled Sobol, seeded at fit time, so the posterior is a deterministic, smooth
+function of x that optimisers can differentiate), then the HF GP's predictions at [x, f_s] are
+moment-matched: mean = E_s[μ_s], var = E_s[σ_s²] + Var_s[μ_s]. The posterior is a Gaussian with
+that mean and DIAGONAL covariance: exact in its marginals up to the Gaussian approximation, so it is
+right for analytic (q = 1) EI/LogEI, not for joint q > 1 sampling.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from botorch.models import SingleTaskGP
+from botorch.models.model import Model
+from botorch.models.transforms.outcome import Standardize
+from botorch.posteriors import GPyTorchPosterior
+from botorch.sampling.qmc import NormalQMCEngine
+from gpytorch.distributions import MultivariateNormal
+from gpytorch.likelihoods import GaussianLikelihood
+from linear_operator.operators import DiagLinearOperator
+from torch import Tensor
+
+from tuner.models._common import (
+    DEFAULT_MAXITER,
+    DTYPE,
+    NOISE_BOUNDS,
+    as_inputs,
+    as_targets,
+    fit_with_restarts,
+    matern_ard,
+    noise_interval,
+    sample_lengthscales,
+    scaled,
+)
+from tuner.models.sfgp import fit_sfgp
+
+DEFAULT_N_MC = 32  # 1-D scrambled-Sobol normal draws: ample for two moments
+# k_ρ(x) scales how the HF depends on the LF value; it should vary slowly in x or the LF
+# information cannot carry beyond the few HF points. Gamma(3, 2): mean 1.5, mode 1.
+RHO_LENGTHSCALE_PRIOR = (3.0, 2.0)
+
+
+class NARGP(Model):
+    """The fitted pair (LF GP, HF GP on [x, f̃]) with MC moment-matched HF prediction."""
+
+    def __init__(
+        self, lf: SingleTaskGP, hf: SingleTaskGP, f_lo: float, f_span: float, z: Tensor
+    ) -> None:
+        super().__init__()
+        self.lf, self.hf = lf, hf
+        self.f_lo, self.f_span = f_lo, f_span
+        self.register_buffer("z", z.to(DTYPE))
+
+    @property
+    def num_outputs(self) -> int:
+        return 1
+
+    @property
+    def batch_shape(self) -> torch.Size:
+        return torch.Size([])
+
+    def feature(self, f: Tensor) -> Tensor:
+        """LF value (original units) → the HF GP's extra input column."""
+        return (f - self.f_lo) / self.f_span
+
+    def moments(self, X: Tensor, observation_noise: bool = False) -> tuple[Tensor, Tensor]:
+        """Moment-matched HF mean and variance at X [..., q, d], each [..., q]."""
+        post_lf = self.lf.posterior(X)
+        mu_lf = post_lf.mean  # [..., q, 1]
+        sd_lf = post_lf.variance.clamp_min(1e-12).sqrt()
+        z = self.z.view(-1, *([1] * mu_lf.dim()))  # [S, 1, ..., 1]
+        f = mu_lf.unsqueeze(0) + sd_lf.unsqueeze(0) * z  # [S, ..., q, 1]
+        X_aug = torch.cat([X.unsqueeze(0).expand(f.shape[:-1] + X.shape[-1:]), self.feature(f)], -1)
+        post_hf = self.hf.posterior(X_aug, observation_noise=observation_noise)
+        means, variances = post_hf.mean.squeeze(-1), post_hf.variance.squeeze(-1)
+        mean = means.mean(0)
+        var = variances.mean(0) + means.var(0, unbiased=False)
+        return mean, var
+
+    def posterior(
+        self,
+        X: Tensor,
+        output_indices: list[int] | None = None,
+        observation_noise: bool | Tensor = False,
+        posterior_transform: Any = None,
+        **kwargs: Any,
+    ) -> GPyTorchPosterior:
+        mean, var = self.moments(X, observation_noise=bool(observation_noise))
+        posterior = GPyTorchPosterior(MultivariateNormal(mean, DiagLinearOperator(var)))
+        return posterior_transform(posterior) if posterior_transform is not None else posterior
+
+
+def build_hf_gp(
+    X_aug: Tensor, Y: Tensor, *, noise_bounds: tuple[float, float] = NOISE_BOUNDS
+) -> SingleTaskGP:
+    """HF GP on [x, f̃] with k_ρ(x)·k_f(f̃) + k_δ(x); unfitted."""
+    d = X_aug.shape[-1] - 1
+    x_dims = tuple(range(d))
+    k_rho = matern_ard(d, active_dims=x_dims, lengthscale_prior=RHO_LENGTHSCALE_PRIOR)
+    k_rho_f = scaled(k_rho * matern_ard(1, active_dims=(d,)))
+    k_delta = scaled(matern_ard(d, active_dims=x_dims), 0.1)
+    likelihood = GaussianLikelihood(noise_constraint=noise_interval(noise_bounds)).to(X_aug)
+    return SingleTaskGP(
+        X_aug,
+        Y,
+        likelihood=likelihood,
+        covar_module=k_rho_f + k_delta,
+        outcome_transform=Standardize(m=1),
+    )
+
+
+def _perturb(hf: SingleTaskGP, gen: torch.Generator) -> None:
+    k_rho_f, k_delta = hf.covar_module.kernels
+    for k in (*k_rho_f.base_kernel.kernels, k_delta.base_kernel):
+        sample_lengthscales(k, gen)
+
+
+def fit_nargp(
+    X_lf: np.ndarray | Tensor,
+    Y_lf: np.ndarray | Tensor,
+    X_hf: np.ndarray | Tensor,
+    Y_hf: np.ndarray | Tensor,
+    *,
+    seed: int | None = None,
+    restarts: int = 2,
+    n_mc: int = DEFAULT_N_MC,
+    noise_bounds: tuple[float, float] = NOISE_BOUNDS,
+    maxiter: int = DEFAULT_MAXITER,
+) -> NARGP:
+    """Fit LF GP, then the HF GP on [x, μ_L(x)]; ``n_mc`` fixed draws for prediction."""
+    Xl = as_inputs(X_lf, "X_lf")
+    Xh = as_inputs(X_hf, "X_hf", d=Xl.shape[1] if Xl.shape[0] else None)
+    if Xl.shape[0] == 0 or Xh.shape[0] == 0:
+        raise ValueError("NARGP needs at least one LF and one HF observation")
+    Yl, Yh = as_targets(Y_lf, "Y_lf", Xl.shape[0]), as_targets(Y_hf, "Y_hf", Xh.shape[0])
+    lf = fit_sfgp(Xl, Yl, seed=seed, restarts=restarts, noise_bounds=noise_bounds, maxiter=maxiter)
+    f_lo = float(Yl.min())
+    f_span = float(Yl.max() - Yl.min()) or 1.0
+    with torch.no_grad():
+        f_hf = lf.posterior(Xh).mean
+    hf = build_hf_gp(torch.cat([Xh, (f_hf - f_lo) / f_span], -1), Yh, noise_bounds=noise_bounds)
+    fit_with_restarts(hf, lambda g: _perturb(hf, g), restarts=restarts, seed=seed, maxiter=maxiter)
+    z = NormalQMCEngine(d=1, seed=0 if seed is None else int(seed)).draw(n_mc).squeeze(-1)
+    model = NARGP(lf, hf, f_lo, f_span, z)
+    model.eval()
+    return model
