@@ -42,3 +42,30 @@ def plot_lap(trace: dict[str, np.ndarray], path: str | Path, title: str = "") ->
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+REGRET_FLOOR = 1e-5  # log plots: regret ≤ 0 (found J ≤ the dense-search J*) is drawn at this floor
+
+
+def plot_regret(studies: dict, path: str | Path, title: str, labels: dict[str, str]) -> None:
+    """Median simple regret with its min–max band, log scale, one panel per study (Fig. 6/7)."""
+    plt = _pyplot()
+    names = list(studies)
+    fig, axes = plt.subplots(1, len(names), figsize=(4.6 * len(names), 3.8), squeeze=False)
+    for ax, name in zip(axes[0], names):
+        for i, (method, runs) in enumerate((m, r) for m, r in studies[name].items()
+                                           if not m.startswith("_")):
+            arr = np.maximum(np.asarray(runs, dtype=float), REGRET_FLOOR)
+            q = np.arange(1, arr.shape[1] + 1)
+            ax.plot(q, np.median(arr, axis=0), color=f"C{i}", label=labels.get(method, method))
+            ax.fill_between(q, arr.min(axis=0), arr.max(axis=0), color=f"C{i}", alpha=0.2)
+        ax.set_yscale("log")
+        ax.set_xlabel("HF evaluations")
+        ax.set_ylabel("simple regret")
+        ax.set_title(name)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
