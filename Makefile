@@ -5,7 +5,7 @@ BIN     := $(VENV)/bin
 PIP     := $(BIN)/pip install -c constraints.txt
 STAMP   := $(VENV)/.installed
 
-.PHONY: setup demo test test-host test-vcan bench lint clean
+.PHONY: setup demo test test-host test-vcan vcan-deps bench lint clean
 
 setup: $(STAMP)
 
@@ -17,12 +17,22 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 demo: setup
-	$(BIN)/hil-tune demo
+	$(BIN)/hil-tune demo --out demo-out
+	@echo
+	@echo "Open the operator console on the demo session:"
+	@echo "  $(BIN)/hil-tune console --session demo-out/session.db"
 
-test: test-host
+test: test-host test-vcan
 
 test-host: setup
 	$(BIN)/python -m pytest -q
+
+# SocketCAN tests: qemu + Debian's kernel (ships vcan.ko) + virtme-ng + can-utils, installed once
+vcan-deps: setup
+	bash tests/vcan/install_deps.sh
+
+test-vcan: setup vcan-deps
+	bash tests/vcan/run_vm.sh
 
 bench: setup
 	$(BIN)/hil-tune bench sim-speed --json --out bench/results/sim_speed.json

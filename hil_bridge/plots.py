@@ -69,3 +69,47 @@ def plot_regret(studies: dict, path: str | Path, title: str, labels: dict[str, s
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_sim_vs_true(trials, sim_costs, path: str | Path) -> None:
+    """The paper's Fig. 8: simulated vs. true (car) cost of every lap, numbered in order."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    for t, js in zip(trials, sim_costs):
+        if t.model_cost is None:
+            continue
+        jt = t.model_cost
+        marker = "s" if t.kind.startswith("baseline") else ("x" if t.status == "failed" else "o")
+        ax.scatter(js, jt, marker=marker, color="C1" if t.kind.startswith("baseline") else "C0")
+        ax.annotate(str(t.number), (js, jt), textcoords="offset points", xytext=(4, 3), fontsize=8)
+    lo = 0.0
+    hi = max([1.05] + [float(j) for j in sim_costs])
+    ax.plot([lo, hi], [lo, hi], color="0.6", lw=0.8, ls="--")
+    ax.set_xlabel("simulated cost (nominal model)")
+    ax.set_ylabel("true cost (test vehicle)")
+    ax.set_title("Simulated vs. true cost (□ baselines, × failed)")
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_cost_per_query(proposals, refs: dict[str, float], path: str | Path) -> None:
+    """The paper's Fig. 9: true cost per query, with the baselines as dashed lines."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4))
+    q = [i + 1 for i, t in enumerate(proposals) if t.model_cost is not None]
+    j = [t.model_cost for t in proposals if t.model_cost is not None]
+    ax.plot(q, j, "o-", color="C2", label="AR1GP-BO")
+    if j:
+        ax.plot(q, np.minimum.accumulate(j), color="C2", alpha=0.4, lw=3, label="best so far")
+    for i, (label, c) in enumerate(refs.items()):
+        if c is not None:
+            ax.axhline(c, ls="--", color=f"C{i}", label=label)
+    ax.set_xlabel("query")
+    ax.set_ylabel("true cost J")
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

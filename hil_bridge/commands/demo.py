@@ -1,0 +1,51 @@
+"""`hil-tune demo`: the whole two-stage workflow headless, against the simulated car over CAN."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from hil_bridge.cliargs import print_json
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "demo",
+        help="stage 1 + stage 2 against the simulated car over CAN, with a report",
+        description="Stage 1 on the nominal simulation, then AR1GP-BO on the simulated test "
+        "vehicle over an in-process virtual CAN bus (time accelerated), with the two baselines "
+        "(manual θ, best θ from simulation). Writes summary.json, the session, MCAP logs and the "
+        "paper-style figures and table to --out.",
+    )
+    p.add_argument("--out", default="demo-out", help="output directory (default: demo-out)")
+    p.add_argument("--session", help="session file (default: OUT/session.db); an existing one resumes")
+    p.add_argument("--laps", type=int, default=15, help="stage-2 proposals to drive (default 15)")
+    p.add_argument("--time-scale", type=float, default=0.0,
+                   help="ECU pacing: 1 = real time, 0 = as fast as possible (default 0)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true", help="print summary.json")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil_bridge.demo import DemoSettings, run_demo, say, tab3
+    from hil_bridge.errors import UserError
+
+    if args.laps < 1:
+        raise UserError("--laps must be at least 1")
+    out = Path(args.out)
+    s = DemoSettings(out=out, session=Path(args.session) if args.session else out / "session.db",
+                     laps=args.laps, time_scale=args.time_scale, seed=args.seed)
+    summary = run_demo(s)
+    if args.json:
+        print_json(summary)
+    else:
+        print(tab3(summary))
+        b = summary.get("best")
+        if b:
+            print(f"\nbest: J = {b['cost']:.4f} at lap {b['lap']} of {summary['laps']}, "
+                  f"{summary['failures']} failed laps, {summary['wall_time_s']:.0f} s")
+        print(f"report in {out}/ (summary.json, fig8_sim_vs_true.png, fig9_cost_per_query.png, "
+              f"tab3.md, logs/)")
+    say("open the console on this session: .venv/bin/hil-tune console --session " + str(s.session))
+    return 0
