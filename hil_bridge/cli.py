@@ -37,6 +37,9 @@ def main(argv: list[str] | None = None) -> int:
     except UserError as exc:
         print(f"hil-tune {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # e.g. `hil-tune … | head`
+        sys.stderr.close()
+        return 0
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return 130

@@ -11,8 +11,10 @@ completed     ``completed`` with J re-scored with the *session's* weights
 failed        ``failed`` (the session feeds its failure cost to the model)
 invalid       ``invalid`` (telemetry lost frames: reported, never modelled)
 timeout/error ``invalid`` with the reason as note (the lap's J is unknown)
-aborted       left ``running`` for the operator: :func:`resolve_abort` marks it a controller
-              failure or abandons it for an external reason (with a note)
+aborted       by the operator: left ``running`` for the operator to judge — :func:`resolve_abort`
+              marks it a controller failure or abandons it for an external reason (a note);
+              by anything else (ECU heartbeat watchdog, tool safety, shutdown): ``abandoned``
+              with the reason — an external cause, not the controller's doing
 ============  =============================================================
 """
 
@@ -37,8 +39,28 @@ def lap_log_path(log_dir: str | Path | None, trial_no: int) -> Path | None:
     return Path(log_dir) / f"lap_{trial_no:03d}.mcap"
 
 
-async def write_trial(client, trial) -> Any:
-    """Write the trial's θ to the ECU and wait for the matching acknowledgement."""
+def attach_lap_log(client, log_dir: str | Path | None, trial_no: int) -> Path | None:
+    """Log everything on the bus from now on to trial n's MCAP file (closing a previous one), so
+    the file holds the θ write as well as the lap and replays on its own."""
+    from hil_bridge.mcap_log import McapLogWriter
+
+    detach_lap_log(client)
+    path = lap_log_path(log_dir, trial_no)
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        client.log = McapLogWriter(path, metadata={"trial": str(trial_no)})
+    return path
+
+
+def detach_lap_log(client) -> None:
+    log, client.log = client.log, None
+    if log is not None:
+        log.close()
+
+
+async def write_trial(client, trial, *, log_dir: str | Path | None = None) -> Any:
+    """Write the trial's θ to the ECU (logging from here on) and wait for the matching ack."""
+    attach_lap_log(client, log_dir, trial.number)
     return await client.write_params(np.asarray(trial.theta, dtype=float))
 
 
@@ -55,14 +77,20 @@ async def drive_trial(session, client, trial, *, log_dir: str | Path | None = No
     """mark running → drive the lap → tell the outcome. Returns ``(trial, lap_result)``."""
     log_path = lap_log_path(log_dir, trial.number)
     session.mark_running(trial.number, str(log_path) if log_path else None)
-    result = await client.run_lap(on_sample=on_sample, log_path=log_path)
+    try:
+        result = await client.run_lap(on_sample=on_sample)
+    finally:
+        detach_lap_log(client)
     return tell_result(session, trial.number, result), result
 
 
 def tell_result(session, trial_no: int, result):
     """Record a lap result in the session (see the table in the module docstring)."""
     if result.status == "aborted":
-        return session.trial(trial_no)
+        if (result.reason or "OPERATOR").startswith("OPERATOR"):
+            return session.trial(trial_no)
+        return session.tell(trial_no, "abandoned", lap_time=result.lap_time,
+                            stats=result.stats.as_dict(), note=f"lap aborted: {result.reason}")
     outcome = LAP_TO_OUTCOME.get(result.status, "invalid")
     stats = result.stats.as_dict()
     if outcome == "completed":
@@ -78,3 +106,18 @@ def resolve_abort(session, trial_no: int, *, as_failure: bool, note: str | None 
     if as_failure:
         return session.tell(trial_no, "failed", note=note or "aborted by the operator: controller failure")
     return session.tell(trial_no, "abandoned", note=note or "aborted by the operator: external reason")
+
+
+def import_replayed_lap(session, result, log_path: str | Path) -> int:
+    """Put a replayed lap into a session: it settles the session's own trial that logged to this
+    file if that one is still open or interrupted, else it is added as an ``imported`` trial."""
+    log = str(Path(log_path).resolve())
+    for t in session.trials():
+        if t.log_path and str(Path(t.log_path).resolve()) == log:
+            if t.status in ("running", "interrupted"):
+                return tell_result(session, t.number, result).number
+            return t.number  # already settled: importing it again would count the lap twice
+    trial = session.add_imported(result.theta, log)
+    if result.status == "aborted":
+        return session.tell(trial.number, "abandoned", note="imported lap was aborted").number
+    return tell_result(session, trial.number, result).number

@@ -459,7 +459,7 @@ class Session:
         baseline again while it is still pending returns it (idempotent across a crash).
         """
         conn = self._writable()
-        if kind not in KINDS or kind == "proposal":
+        if kind not in ("baseline-manual", "baseline-sim"):
             raise SessionError(
                 f"baseline kind must be 'baseline-manual' or 'baseline-sim', got {kind!r}"
             )
@@ -488,6 +488,22 @@ class Session:
                 theta=json.dumps(list(t)),
                 status="pending",
             )
+
+    def add_imported(self, theta: Sequence[float], log_path: str | Path) -> Trial:
+        """A lap driven outside this session (replayed from its log), opened as ``running`` so
+        that :meth:`tell` records its outcome. Its kind, ``imported``, keeps it apart from
+        proposals and baselines; a completed or failed import is HF data like any real lap."""
+        conn = self._writable()
+        t = as_theta(theta, "imported θ")
+        open_trial = self._open_trial()
+        if open_trial is not None:
+            raise SessionError(
+                f"trial {open_trial.number} is {open_trial.status}: finish it before importing laps"
+            )
+        with store.transaction(conn):
+            return self._insert(conn, number=self._next_number(), kind="imported",
+                                theta=json.dumps(list(t)), status="running",
+                                started_at=now_iso(), log_path=str(log_path))
 
     def mark_running(self, trial_no: int, log_path: str | Path | None = None) -> None:
         """Commit that the lap of a pending trial is starting (call before starting it)."""

@@ -29,7 +29,7 @@ APP_ID = "hil-tuner-session"
 SCHEMA_VERSION = 1
 
 STATUSES = ("pending", "running", "completed", "failed", "abandoned", "interrupted", "invalid")
-KINDS = ("proposal", "baseline-manual", "baseline-sim")
+KINDS = ("proposal", "baseline-manual", "baseline-sim", "imported")
 
 _SCHEMA = f"""
 CREATE TABLE meta (

@@ -20,9 +20,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="demo-out", help="output directory (default: demo-out)")
     p.add_argument("--session", help="session file (default: OUT/session.db); an existing one resumes")
     p.add_argument("--laps", type=int, default=15, help="stage-2 proposals to drive (default 15)")
-    p.add_argument("--time-scale", type=float, default=0.0,
-                   help="ECU pacing: 1 = real time, 0 = as fast as possible (default 0)")
+    p.add_argument("--time-scale", type=float, default=10.0,
+                   help="ECU pacing: 1 = real time, 10 = ten times faster (default 10)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--ipv", type=int, default=40, help="stage-1 IPV runs (default 40)")
+    p.add_argument("--ei", type=int, default=40, help="stage-1 EI runs (default 40)")
     p.add_argument("--json", action="store_true", help="print summary.json")
     p.set_defaults(func=run)
 
@@ -35,7 +37,8 @@ def run(args: argparse.Namespace) -> int:
         raise UserError("--laps must be at least 1")
     out = Path(args.out)
     s = DemoSettings(out=out, session=Path(args.session) if args.session else out / "session.db",
-                     laps=args.laps, time_scale=args.time_scale, seed=args.seed)
+                     laps=args.laps, time_scale=args.time_scale, seed=args.seed,
+                     n_ipv=args.ipv, n_ei=args.ei)
     summary = run_demo(s)
     if args.json:
         print_json(summary)
