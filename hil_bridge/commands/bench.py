@@ -28,6 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     o = bsub.add_parser("optima", help="dense-search global optimum J* per scenario")
     o.add_argument("--scenarios", default=",".join(PAPER_SCENARIOS + ("test-vehicle",)))
     o.add_argument("--log2-n", type=int, default=16, help="Sobol points = 2^N (default 16)")
+    o.add_argument("--missing-only", action="store_true",
+                   help="keep the scenarios already in --out, compute only the others")
     _common(o, "optima.json", run_optima)
 
     from hil_bridge.commands import _bench_more
@@ -75,12 +77,17 @@ def run_optima(args: argparse.Namespace) -> int:
             get_scenario(n)
         except ValueError as exc:
             raise UserError(str(exc)) from None
-    result: dict = {}
+    out = Path(args.out)
+    # merged into the existing file scenario by scenario, so a long run keeps what it finished
+    result: dict = json.loads(out.read_text()) if out.exists() else {}
     for n in names:
+        if args.missing_only and n in result:
+            continue
         print(f"[optima] {n}: {2 ** args.log2_n} Sobol laps + refinement …", file=sys.stderr, flush=True)
         result[n] = dense_optimum(n, log2_n=args.log2_n,
                                   progress=lambda m: print("  " + m, file=sys.stderr, flush=True))
         result[n]["command"] = f"{COMMAND} --scenarios {n} --log2-n {args.log2_n}"
+        out.write_text(json.dumps(result, indent=2) + "\n")
     if not args.json:
         print(optima_table(result))
     write_result(args, result)
