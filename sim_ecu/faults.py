@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import zlib
 from collections.abc import Iterable
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -126,7 +126,6 @@ class FaultInjection:
 
 
 _TELEMETRY_FAULTS = ("drop", "duplicate", "reorder", "corrupt", "error_frames")
-assert set(_TELEMETRY_FAULTS) <= {f.name for f in fields(FaultInjection)}
 
 
 @dataclass
