@@ -1,0 +1,801 @@
+"""The ECU client: the TOOL side of the hil-tuner bus protocol (write θ, drive a lap, abort).
+
+:class:`EcuClient` is asyncio-first. A python-can Notifier's reader thread puts received
+frames into an inbox that the event loop drains in bounded batches, so that everything reacting
+to frames runs on the loop (no locks around the client's state) AND the loop's timers (tool
+heartbeat, watchdogs) still run every few milliseconds while the ECU floods the bus: with one
+loop callback per frame, a slow consumer (e.g. MCAP logging) let a backlog grow until the
+heartbeat was late and the ECU fell back to its safe set. The pitfalls of python-can are
+handled here, not left to callers:
+
+- the Notifier's reader thread dies on the first receive error unless a listener handles it:
+  ours does (counted, throttled, reported in ``health``), and a supervisor task replaces a
+  Notifier whose thread died anyway;
+- a cyclic send task stops on its first send error: the heartbeat is an asyncio task of our own
+  that counts send errors and keeps going;
+- the frame handler never lets an exception escape into the Notifier.
+
+Safety rules the client enforces whatever its caller does: θ outside the safe envelope is
+refused before a frame is built (:class:`~hil_bridge.envelope.EnvelopeError`); a lap is only
+armed on a set whose acknowledgement echoed the expected set CRC; :meth:`EcuClient.abort` sends
+LAP_CMD ABORT before anything else (thread-safe as :meth:`EcuClient.abort_now`), and every way a
+lap can go wrong on the tool side (deviation seen in the telemetry, ECU silence, timeout, a
+failing ``on_sample`` callback, cancellation) ends with an ABORT on the bus.
+
+:class:`SyncEcuClient` wraps it for scripts: its own event loop in a background thread, the same
+methods, blocking. Importing this module does not import torch.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import copy
+import enum
+import threading
+import time
+from collections.abc import Callable, Coroutine, Sequence
+from dataclasses import dataclass, field, replace
+from typing import Any, TypeVar
+
+import can
+import numpy as np
+
+from dbc import (
+    AbortReason,
+    AckStatus,
+    Codec,
+    EcuMode,
+    FaultCode,
+    LapCommand,
+    LapReason,
+    LapState,
+    NackReason,
+    param_set_frames,
+    quantise,
+    set_crc,
+)
+from hil_bridge.envelope import Envelope
+from hil_bridge.mcap_log import EventKind, McapLogWriter
+from hil_bridge.recorder import (
+    TELEMETRY_MESSAGES,
+    LapRecorder,
+    LapResult,
+    Sample,
+    decode_stats_delta,
+)
+from sim_ecu.controller import to_normalised, to_physical, validate_theta
+
+#: No telemetry and no LAP_STATUS for this long during a lap: the ECU is taken for dead.
+ECU_SILENCE_S = 1.0
+#: After the bridge saw |e_y| beyond the limit, how long it waits for the ECU's FAILED status.
+FAILURE_GRACE_S = 0.3
+#: After an abort, how long the lap waits for the ECU to confirm ABORTED.
+ABORT_CONFIRM_S = 0.5
+#: Longest wait for ARMED after LAP_CMD ARM; after an explicit refusal, how long to still wait
+#: (a periodic status sent just before the ECU handled ARM may show an old refusal).
+ARM_TIMEOUT_S = 1.0
+ARM_REFUSAL_WAIT_S = 0.15
+SEND_TIMEOUT_S = 0.05
+_WATCH_PERIOD_S = 0.02
+#: Frames handled per loop callback: bounds how long a telemetry burst delays the loop's timers.
+DRAIN_BATCH = 128
+_SUPERVISE_PERIOD_S = 0.25
+
+_RETRIED_NACKS = (NackReason.INCOMPLETE, NackReason.TIMEOUT)
+_ARM_REFUSALS = (LapReason.NO_CONFIRMED_SET, LapReason.HEARTBEAT_LOST, LapReason.NOT_ARMED)
+
+T = TypeVar("T")
+
+
+class ParamWriteError(RuntimeError):
+    """A parameter set could not be confirmed by the ECU."""
+
+
+class AckTimeout(ParamWriteError):
+    """No attempt got a valid acknowledgement (none arrived, or its set CRC did not match)."""
+
+
+class ParamRejected(ParamWriteError):
+    """The ECU refused the set; ``reason`` is the :class:`~dbc.NackReason`."""
+
+    def __init__(self, reason: int, set_id: int) -> None:
+        self.reason = NackReason(reason)
+        self.set_id = set_id
+        super().__init__(f"ECU rejected parameter set {set_id}: {self.reason.name}")
+
+
+class NoConfirmedSet(RuntimeError):
+    """run_lap was called before a parameter set was written and confirmed."""
+
+
+class ClientStateError(RuntimeError):
+    """The client is not started, already closed, or already running a lap."""
+
+
+@dataclass(frozen=True)
+class WriteResult:
+    """A confirmed parameter set: what the ECU applied (quantised) and how it got there."""
+
+    set_id: int
+    theta: tuple[float, ...]  # normalised, of the quantised physical values
+    theta_physical: tuple[float, ...]  # as applied by the ECU (DBC resolution)
+    set_crc: int
+    attempts: int
+    elapsed_s: float
+
+
+@dataclass(frozen=True)
+class BridgeHealth:
+    """A snapshot of the link to the ECU (for the console's status bar and for diagnostics)."""
+
+    started: bool
+    ecu_heartbeat_age_s: float | None  # None: no HB_ECU seen yet
+    ecu_mode: str | None
+    ecu_active_set_id: int | None
+    ecu_lap_state: str | None
+    confirmed_set_id: int | None
+    rx_frames: int
+    tx_frames: int
+    rx_rate_hz: float  # over the last full second
+    tx_rate_hz: float
+    error_frames: int
+    tx_errors: int
+    rx_errors: int
+    handler_errors: int
+    notifier_restarts: int
+    last_error: str | None
+    ecu_faults: dict[str, int]  # active ECU_FAULT codes -> detail
+    decode: dict[str, int]  # the codec's DecodeStats since start
+    bus_state: str
+
+
+class _RateMeter:
+    """Events per second over the last complete one-second window."""
+
+    def __init__(self) -> None:
+        self._window = int(time.monotonic())
+        self._count = 0
+        self._last_rate = 0.0
+
+    def tick(self, now: float) -> None:
+        w = int(now)
+        if w != self._window:
+            self._last_rate = float(self._count) if w == self._window + 1 else 0.0
+            self._window, self._count = w, 0
+        self._count += 1
+
+    def rate(self, now: float) -> float:
+        w = int(now)
+        if w == self._window:
+            return self._last_rate
+        return float(self._count) if w == self._window + 1 else 0.0
+
+
+@dataclass
+class _End:
+    status: str
+    reason: str | None = None
+    lap_time: float | None = None
+
+
+class _Phase(enum.Enum):
+    ARMING = "arming"
+    RUNNING = "running"
+
+
+@dataclass
+class _LapRun:
+    """State of the lap in progress (touched only on the event loop)."""
+
+    recorder: LapRecorder
+    set_id: int
+    on_sample: Callable[[Sample], object] | None
+    end: asyncio.Future[_End]
+    armed: asyncio.Future[None]
+    phase: _Phase = _Phase.ARMING
+    last_rx: float = field(default_factory=time.monotonic)
+    refusal: str | None = None
+    refusal_at: float = 0.0
+    failure_deadline: float | None = None
+    abort_reason: int | None = None
+    abort_deadline: float | None = None
+
+    def finish(self, end: _End) -> None:
+        if not self.end.done():
+            self.end.set_result(end)
+
+
+def _reader_alive(notifier: can.Notifier) -> bool:
+    """Whether every reader thread of a Notifier still runs (fd readers count as alive)."""
+    readers = getattr(notifier, "_readers", [])
+    return all(r.is_alive() for r in readers if isinstance(r, threading.Thread))
+
+
+def _name(enum_type: type[enum.IntEnum], value: int) -> str:
+    try:
+        return enum_type(value).name
+    except ValueError:
+        return str(value)
+
+
+class _Listener(can.Listener):
+    """Runs in the Notifier's thread: hands frames to the client's inbox, handles receive
+    errors (so the thread survives them) and never raises."""
+
+    def __init__(self, client: EcuClient) -> None:
+        self._client = client
+
+    def on_message_received(self, msg: can.Message) -> None:
+        self._client._enqueue(msg)
+
+    def on_error(self, exc: Exception) -> None:
+        self._client._rx_errors += 1
+        self._client._last_error = f"receive: {exc!r}"
+        time.sleep(0.01)  # a bus that keeps failing must not spin the reader thread
+
+
+class EcuClient:
+    """Talks to one ECU over one python-can bus (the caller owns the bus and the log)."""
+
+    def __init__(
+        self,
+        bus: can.BusABC,
+        *,
+        envelope: Envelope | None = None,
+        log: McapLogWriter | None = None,
+        ack_timeout: float = 0.25,
+        retries: int = 3,
+        max_lost: int = 0,
+        heartbeat_period: float = 0.1,
+    ) -> None:
+        if ack_timeout <= 0 or heartbeat_period <= 0:
+            raise ValueError("ack_timeout and heartbeat_period must be > 0")
+        if retries < 0 or max_lost < 0:
+            raise ValueError("retries and max_lost must be >= 0")
+        self.bus = bus
+        self.envelope = envelope or Envelope()
+        self.log = log
+        self.ack_timeout = float(ack_timeout)
+        self.retries = int(retries)
+        self.max_lost = int(max_lost)
+        self.heartbeat_period = float(heartbeat_period)
+        self.codec = Codec()
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._notifier: can.Notifier | None = None
+        self._tasks: list[asyncio.Task[None]] = []
+        self._closed = False
+        self._confirmed: WriteResult | None = None
+        self._next_id = 1
+        self._ack_waiter: tuple[int, asyncio.Future[dict[str, Any]]] | None = None
+        self._lap: _LapRun | None = None
+        # what the ECU told us
+        self._ecu_hb_at: float | None = None
+        self._ecu_mode: int | None = None
+        self._ecu_set: int | None = None
+        self._ecu_state: int | None = None
+        self._ecu_faults: dict[str, int] = {}
+        # counters
+        self._rx = self._tx = self._error_frames = self._tx_errors = self._rx_errors = 0
+        self._inbox: collections.deque[can.Message] = collections.deque()
+        self._drain_scheduled = False
+        self._handler_errors = self._notifier_restarts = 0
+        self._rx_rate, self._tx_rate = _RateMeter(), _RateMeter()
+        self._last_error: str | None = None
+        #: (monotonic time, LapCommand) of the last lap command sent (for latency measurements)
+        self.last_command_sent: tuple[float, int] | None = None
+
+    # -- life cycle ------------------------------------------------------------------------
+
+    async def start(self) -> None:
+        """Start receiving, the tool heartbeat and the supervisor (on the running loop)."""
+        if self._loop is not None:
+            raise ClientStateError("EcuClient already started")
+        self._loop = asyncio.get_running_loop()
+        self._notifier = can.Notifier(self.bus, [_Listener(self)])
+        self._tasks = [
+            asyncio.create_task(self._heartbeat(), name="hil-tool-heartbeat"),
+            asyncio.create_task(self._supervise(), name="hil-notifier-supervisor"),
+        ]
+
+    async def close(self) -> None:
+        """Stop heartbeat and reception (a running lap is aborted first). Idempotent."""
+        if self._closed or self._loop is None:
+            self._closed = True
+            return
+        if self._lap is not None:
+            self._safe_abort(AbortReason.SHUTDOWN)
+        self._closed = True
+        for task in self._tasks:
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        if self._notifier is not None:
+            self._notifier.stop(timeout=1.0)
+        if self.log is not None:
+            self.log.flush()
+
+    async def __aenter__(self) -> EcuClient:
+        await self.start()
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        await self.close()
+
+    def _require_started(self) -> asyncio.AbstractEventLoop:
+        if self._loop is None or self._closed:
+            raise ClientStateError("EcuClient is not running: call start() first")
+        return self._loop
+
+    # -- sending ---------------------------------------------------------------------------
+
+    def _send(self, frame: can.Message) -> None:
+        """Send one frame and log it; raises can.CanError if the bus refuses it."""
+        frame.timestamp = time.time()
+        try:
+            self.bus.send(frame, timeout=SEND_TIMEOUT_S)
+        except can.CanError as exc:
+            self._tx_errors += 1
+            self._last_error = f"send: {exc}"
+            raise
+        self._tx += 1
+        self._tx_rate.tick(time.monotonic())
+        if self.log is not None:
+            sent = copy.copy(frame)
+            sent.is_rx = False
+            self.log.log_frame(sent)
+
+    def _event(self, kind: EventKind, data: dict[str, Any]) -> None:
+        if self.log is not None:
+            self.log.log_event(kind, data)
+
+    async def _heartbeat(self) -> None:
+        next_at = time.monotonic()
+        while True:
+            try:
+                self._send(self.codec.encode("HB_TOOL"))
+            except can.CanError:
+                pass  # counted in _send; the next beat tries again
+            next_at += self.heartbeat_period
+            now = time.monotonic()
+            if next_at < now:  # the loop was blocked: do not burst to catch up
+                next_at = now
+            await asyncio.sleep(next_at - now)
+
+    async def _supervise(self) -> None:
+        """Replace a Notifier whose reader thread died (python-can gives no callback for it)."""
+        while True:
+            await asyncio.sleep(_SUPERVISE_PERIOD_S)
+            notifier = self._notifier
+            if notifier is None or self._closed or _reader_alive(notifier):
+                continue
+            self._last_error = f"receive thread died ({notifier.exception!r}); restarted"
+            notifier.stop(timeout=0.5)
+            self._notifier_restarts += 1
+            self._notifier = can.Notifier(self.bus, [_Listener(self)])
+
+    # -- receiving ---------------------------------------------------------------------------
+
+    def _enqueue(self, msg: can.Message) -> None:
+        """Notifier thread: queue the frame; wake the loop unless a drain is already due."""
+        self._inbox.append(msg)
+        if not self._drain_scheduled:
+            self._drain_scheduled = True
+            loop = self._loop
+            if loop is not None and not loop.is_closed():
+                loop.call_soon_threadsafe(self._drain)
+
+    def _drain(self) -> None:
+        """Loop: handle up to DRAIN_BATCH frames, then let timers run before the rest."""
+        self._drain_scheduled = False  # before popping: a frame queued from now on re-wakes us
+        inbox = self._inbox
+        for _ in range(DRAIN_BATCH):
+            try:
+                msg = inbox.popleft()
+            except IndexError:
+                return
+            try:
+                self._on_frame(msg)
+            except Exception as exc:  # a handler bug must not stop reception
+                self._handler_errors += 1
+                self._last_error = f"frame handler: {exc!r}"
+        if inbox and not self._drain_scheduled:
+            self._drain_scheduled = True
+            asyncio.get_running_loop().call_soon(self._drain)
+
+    def _on_frame(self, msg: can.Message) -> None:
+        now = time.monotonic()
+        self._rx += 1
+        self._rx_rate.tick(now)
+        log = self.log
+        if log is not None:
+            log.log_frame(msg)
+        if msg.is_error_frame:
+            self._error_frames += 1
+            return
+        decoded = self.codec.decode(msg)
+        if decoded is None:
+            return
+        name, signals = decoded
+        if log is not None:
+            log.log_decoded(name, signals, msg.timestamp)
+        if name in TELEMETRY_MESSAGES:
+            self._on_telemetry(name, signals, msg.timestamp, now)
+        elif name == "LAP_STATUS":
+            self._on_status(signals, now)
+        elif name == "PARAM_ACK":
+            waiter = self._ack_waiter
+            if waiter is not None and waiter[0] == int(signals["set_id"]) and not waiter[1].done():
+                waiter[1].set_result(signals)
+        elif name == "HB_ECU":
+            self._ecu_hb_at = now
+            self._ecu_mode = int(signals["mode"])
+            self._ecu_set = int(signals["active_set_id"])
+        elif name == "ECU_FAULT":
+            code = _name(FaultCode, int(signals["fault_code"]))
+            if signals["fault_active"]:
+                self._ecu_faults[code] = int(signals["fault_detail"])
+            else:
+                self._ecu_faults.pop(code, None)
+
+    def _on_telemetry(self, name: str, signals: dict[str, Any], ts: float, now: float) -> None:
+        lap = self._lap
+        if lap is None or lap.phase is not _Phase.RUNNING or lap.end.done():
+            return
+        lap.last_rx = now
+        sample = lap.recorder.feed(name, signals, ts)
+        if lap.recorder.failure is not None and lap.failure_deadline is None:
+            lap.failure_deadline = now + FAILURE_GRACE_S
+        if sample is not None and lap.on_sample is not None:
+            try:
+                lap.on_sample(sample)
+            except Exception as exc:
+                self._safe_abort(AbortReason.TOOL_ERROR)
+                lap.finish(_End("error", f"on_sample raised {exc!r}"))
+
+    def _on_status(self, signals: dict[str, Any], now: float) -> None:
+        state, reason = int(signals["state"]), int(signals["reason"])
+        self._ecu_state = state
+        lap = self._lap
+        if lap is None or lap.end.done():
+            return
+        lap.last_rx = now
+        lap_time = float(signals["lap_time"])
+        same_set = int(signals["set_id"]) == lap.set_id
+        if lap.phase is _Phase.ARMING:
+            if state == LapState.ARMED and same_set:
+                if not lap.armed.done():
+                    lap.armed.set_result(None)
+            elif state == LapState.IDLE and reason in _ARM_REFUSALS:
+                lap.refusal, lap.refusal_at = _name(LapReason, reason), now
+            elif state == LapState.ABORTED and lap.abort_reason is not None:
+                lap.finish(_End("aborted", _name(LapReason, reason), lap_time))
+            return
+        if state == LapState.COMPLETED and same_set:
+            lap.finish(_End("completed", None, lap_time))
+        elif state == LapState.FAILED and same_set:
+            lap.finish(_End("failed", _name(LapReason, reason), lap_time))
+        elif state == LapState.ABORTED:
+            lap.finish(_End("aborted", _name(LapReason, reason), lap_time))
+        elif state == LapState.IDLE:
+            lap.finish(_End("error", f"ECU went back to IDLE ({_name(LapReason, reason)})"))
+
+    # -- parameter sets --------------------------------------------------------------------
+
+    def _take_set_id(self) -> int:
+        set_id = self._next_id
+        if set_id == self._ecu_set:  # never reuse the id the ECU has applied right now
+            set_id = set_id % 255 + 1
+        self._next_id = set_id % 255 + 1
+        return set_id
+
+    async def write_params(self, theta_normalised: Sequence[float]) -> WriteResult:
+        """Write θ (normalised [0,1]⁶) and wait until the ECU confirms exactly these values.
+
+        Raises ValueError (θ malformed), :class:`~hil_bridge.envelope.EnvelopeError` (outside
+        the safe envelope: nothing is sent), :class:`ParamRejected` (the ECU refused; INCOMPLETE
+        and TIMEOUT are retried), :class:`AckTimeout` (no valid ack after 1 + ``retries``
+        attempts, each with a new set id). After any failure there is no confirmed set.
+        """
+        loop = self._require_started()
+        theta = validate_theta(theta_normalised)[0]
+        physical = to_physical(theta)
+        self.envelope.check(physical)
+        applied = quantise(physical.tolist())
+        self._confirmed = None
+        t0 = time.monotonic()
+        problems: list[str] = []
+        for attempt in range(1, self.retries + 2):
+            set_id = self._take_set_id()
+            expected = set_crc(set_id, applied)
+            future: asyncio.Future[dict[str, Any]] = loop.create_future()
+            self._ack_waiter = (set_id, future)
+            self._event(EventKind.PARAM_WRITE, {
+                "set_id": set_id, "attempt": attempt, "theta": [float(v) for v in theta],
+                "theta_physical": list(applied), "set_crc": expected,
+            })
+            try:
+                for frame in param_set_frames(self.codec, applied, set_id):
+                    self._send(frame)
+                ack = await asyncio.wait_for(future, self.ack_timeout)
+            except TimeoutError:
+                problems.append(f"set {set_id}: no PARAM_ACK within {self.ack_timeout:g} s")
+                self._event(EventKind.PARAM_ACK, {"set_id": set_id, "ok": False, "timeout": True})
+                continue
+            except can.CanError as exc:
+                problems.append(f"set {set_id}: send failed ({exc})")
+                continue
+            finally:
+                self._ack_waiter = None
+            status, reason, crc = int(ack["status"]), int(ack["reason"]), int(ack["set_crc"])
+            ok = status == AckStatus.ACCEPTED and crc == expected
+            self._event(EventKind.PARAM_ACK, {
+                "set_id": set_id, "ok": ok, "status": _name(AckStatus, status),
+                "reason": _name(NackReason, reason), "set_crc": crc, "expected_crc": expected,
+            })
+            if ok:
+                result = WriteResult(
+                    set_id=set_id,
+                    theta=tuple(float(v) for v in np.clip(to_normalised(np.array(applied)), 0, 1)),
+                    theta_physical=tuple(applied),
+                    set_crc=crc,
+                    attempts=attempt,
+                    elapsed_s=time.monotonic() - t0,
+                )
+                self._confirmed = result
+                return result
+            if status == AckStatus.ACCEPTED:
+                problems.append(f"set {set_id}: ack CRC {crc:#010x} != expected {expected:#010x}")
+            elif reason in _RETRIED_NACKS:
+                problems.append(f"set {set_id}: rejected {_name(NackReason, reason)}")
+            else:
+                raise ParamRejected(reason, set_id)
+        raise AckTimeout(
+            f"parameter set not confirmed after {self.retries + 1} attempts: " + "; ".join(problems)
+        )
+
+    @property
+    def confirmed(self) -> WriteResult | None:
+        """The set the ECU last confirmed (None before a write, or after a failed one)."""
+        return self._confirmed
+
+    # -- laps ------------------------------------------------------------------------------
+
+    def _send_command(self, command: int, set_id: int, reason: int = 0) -> None:
+        frame = self.codec.encode(
+            "LAP_CMD", {"command": int(command), "set_id": set_id, "reason": int(reason)}
+        )
+        self._send(frame)
+        self.last_command_sent = (time.monotonic(), int(command))
+
+    def abort_now(self, reason: int = AbortReason.OPERATOR) -> None:
+        """Send LAP_CMD ABORT at once, from any thread; a running ``run_lap`` then returns
+        "aborted". Raises can.CanError if the bus refused the frame."""
+        lap = self._lap
+        self._send_command(LapCommand.ABORT, lap.set_id if lap else 0, int(reason))
+        loop = self._loop
+        if loop is None or loop.is_closed():
+            return
+        try:
+            running = asyncio.get_running_loop()
+        except RuntimeError:
+            running = None
+        if running is loop:
+            self._after_abort(int(reason))
+        else:
+            loop.call_soon_threadsafe(self._after_abort, int(reason))
+
+    async def abort(self, reason: int = AbortReason.OPERATOR) -> None:
+        """Abort the lap: the ABORT frame is sent before this coroutine yields."""
+        self.abort_now(reason)
+
+    def _after_abort(self, reason: int) -> None:
+        self._event(EventKind.LAP_ABORT, {"reason": _name(AbortReason, reason)})
+        lap = self._lap
+        if lap is not None and not lap.end.done() and lap.abort_reason is None:
+            lap.abort_reason = reason
+            lap.abort_deadline = time.monotonic() + ABORT_CONFIRM_S
+
+    def _safe_abort(self, reason: int) -> None:
+        """Abort on the tool's own initiative; a bus error is recorded, never raised."""
+        try:
+            self.abort_now(reason)
+        except can.CanError:
+            pass
+
+    async def run_lap(
+        self,
+        *,
+        on_sample: Callable[[Sample], object] | None = None,
+        timeout: float | None = None,
+    ) -> LapResult:
+        """ARM the confirmed set, START, record the telemetry, return the scored lap.
+
+        ``on_sample(sample)`` is called on the event loop for every complete sample (keep it
+        quick; if it raises, the lap is aborted and ends "error"). ``timeout`` (s, from START)
+        ends the lap as "timeout" (and aborts it). Raises :class:`NoConfirmedSet` without a
+        confirmed set; everything that goes wrong during the lap is in the result's status.
+        """
+        loop = self._require_started()
+        if self._lap is not None:
+            raise ClientStateError("a lap is already running")
+        confirmed = self._confirmed
+        if confirmed is None:
+            raise NoConfirmedSet("no confirmed parameter set: write_params() must succeed first")
+        lap = _LapRun(
+            recorder=LapRecorder(
+                set_id=confirmed.set_id, theta=confirmed.theta,
+                theta_physical=confirmed.theta_physical, max_lost=self.max_lost,
+            ),
+            set_id=confirmed.set_id,
+            on_sample=on_sample,
+            end=loop.create_future(),
+            armed=loop.create_future(),
+        )
+        before = replace(self.codec.stats)
+        self._lap = lap
+        try:
+            end = await self._drive(lap, timeout)
+        except asyncio.CancelledError:
+            self._safe_abort(AbortReason.SHUTDOWN)
+            raise
+        finally:
+            self._lap = None
+        result = lap.recorder.result(
+            end.status, lap_time=end.lap_time, reason=end.reason,
+            decode_stats=decode_stats_delta(before, self.codec.stats),
+        )
+        self._event(EventKind.LAP_END, result.summary())
+        return result
+
+    async def _drive(self, lap: _LapRun, timeout: float | None) -> _End:
+        self._event(EventKind.LAP_ARM, {"set_id": lap.set_id})
+        t0 = time.monotonic()
+        self._send_command(LapCommand.ARM, lap.set_id)
+        while not lap.armed.done() and not lap.end.done():
+            await asyncio.wait({lap.armed, lap.end}, timeout=_WATCH_PERIOD_S)
+            now = time.monotonic()
+            if lap.refusal and now - lap.refusal_at > ARM_REFUSAL_WAIT_S:
+                return _End("error", f"ECU refused to arm: {lap.refusal}")
+            if now - t0 > ARM_TIMEOUT_S:
+                state = _name(LapState, self._ecu_state) if self._ecu_state is not None else "none"
+                return _End("error", f"ECU did not arm within {ARM_TIMEOUT_S:g} s (state {state})")
+            self._check_abort(lap, now)
+        if lap.end.done():
+            return lap.end.result()
+        lap.phase = _Phase.RUNNING
+        lap.last_rx = t_start = time.monotonic()
+        self._send_command(LapCommand.START, lap.set_id)
+        self._event(EventKind.LAP_START, {"set_id": lap.set_id})
+        while not lap.end.done():
+            await asyncio.wait({lap.end}, timeout=_WATCH_PERIOD_S)
+            if lap.end.done():
+                break
+            now = time.monotonic()
+            self._check_abort(lap, now)
+            if lap.failure_deadline is not None and now > lap.failure_deadline:
+                self._safe_abort(AbortReason.TOOL_SAFETY)
+                k, e_y = lap.recorder.failure or (-1, float("nan"))
+                lap.finish(_End(
+                    "failed", f"DEVIATION_LIMIT (bridge: |e_y| = {abs(e_y):.3f} m at k = {k}; "
+                    "no FAILED status from the ECU, lap aborted)",
+                    (k + 1) * lap.recorder.dt,
+                ))
+            elif now - lap.last_rx > ECU_SILENCE_S:
+                self._safe_abort(AbortReason.TOOL_ERROR)
+                lap.finish(_End("error", f"ECU silent for more than {ECU_SILENCE_S:g} s"))
+            elif timeout is not None and now - t_start > timeout:
+                self._safe_abort(AbortReason.TOOL_ERROR)
+                lap.finish(_End("timeout", f"lap not finished within {timeout:g} s"))
+        return lap.end.result()
+
+    @staticmethod
+    def _check_abort(lap: _LapRun, now: float) -> None:
+        if lap.abort_deadline is not None and now > lap.abort_deadline:
+            reason = _name(AbortReason, lap.abort_reason or 0)
+            lap.finish(_End("aborted", f"{reason} (ECU did not confirm the abort)"))
+
+    # -- health ----------------------------------------------------------------------------
+
+    @property
+    def health(self) -> BridgeHealth:
+        now = time.monotonic()
+        try:
+            bus_state = self.bus.state.name
+        except (NotImplementedError, AttributeError, can.CanError):
+            bus_state = "unknown"
+        return BridgeHealth(
+            started=self._loop is not None and not self._closed,
+            ecu_heartbeat_age_s=None if self._ecu_hb_at is None else now - self._ecu_hb_at,
+            ecu_mode=None if self._ecu_mode is None else _name(EcuMode, self._ecu_mode),
+            ecu_active_set_id=self._ecu_set,
+            ecu_lap_state=None if self._ecu_state is None else _name(LapState, self._ecu_state),
+            confirmed_set_id=self._confirmed.set_id if self._confirmed else None,
+            rx_frames=self._rx,
+            tx_frames=self._tx,
+            rx_rate_hz=self._rx_rate.rate(now),
+            tx_rate_hz=self._tx_rate.rate(now),
+            error_frames=self._error_frames,
+            tx_errors=self._tx_errors,
+            rx_errors=self._rx_errors,
+            handler_errors=self._handler_errors,
+            notifier_restarts=self._notifier_restarts,
+            last_error=self._last_error,
+            ecu_faults=dict(self._ecu_faults),
+            decode=self.codec.stats.as_dict(),
+            bus_state=bus_state,
+        )
+
+
+class SyncEcuClient:
+    """Blocking facade over :class:`EcuClient` for scripts: the client lives on an event loop
+    in a background thread, so heartbeats keep going while the script computes.
+
+    ``on_sample`` callbacks run in that background thread. :meth:`abort` may be called from any
+    thread (e.g. a signal handler or a UI thread) while :meth:`run_lap` blocks another.
+    """
+
+    def __init__(self, bus: can.BusABC, **kwargs: Any) -> None:
+        self.client = EcuClient(bus, **kwargs)
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(
+            target=self._loop.run_forever, name="hil-ecu-client", daemon=True
+        )
+        self._thread.start()
+        self._closed = False
+
+    def _call(self, coro: Coroutine[Any, Any, T]) -> T:
+        if self._closed:
+            coro.close()
+            raise ClientStateError("SyncEcuClient is closed")
+        return asyncio.run_coroutine_threadsafe(coro, self._loop).result()
+
+    def start(self) -> SyncEcuClient:
+        self._call(self.client.start())
+        return self
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        try:
+            self._call(self.client.close())
+        finally:
+            self._closed = True
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            self._thread.join(5.0)
+            self._loop.close()
+
+    def write_params(self, theta_normalised: Sequence[float]) -> WriteResult:
+        return self._call(self.client.write_params(theta_normalised))
+
+    def run_lap(
+        self,
+        *,
+        on_sample: Callable[[Sample], object] | None = None,
+        timeout: float | None = None,
+    ) -> LapResult:
+        future = asyncio.run_coroutine_threadsafe(
+            self.client.run_lap(on_sample=on_sample, timeout=timeout), self._loop
+        )
+        try:
+            return future.result()
+        except KeyboardInterrupt:
+            self.client.abort_now(AbortReason.OPERATOR)
+            future.result(timeout=2 * ABORT_CONFIRM_S + 1.0)
+            raise
+
+    def abort(self, reason: int = AbortReason.OPERATOR) -> None:
+        self.client.abort_now(reason)
+
+    @property
+    def confirmed(self) -> WriteResult | None:
+        return self.client.confirmed
+
+    @property
+    def health(self) -> BridgeHealth:
+        return self.client.health
+
+    def __enter__(self) -> SyncEcuClient:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

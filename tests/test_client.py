@@ -1,0 +1,288 @@
+"""The ECU client against the real simulated ECU (sim_ecu.ecu.SimEcu) on a python-can virtual bus.
+
+Every test drives the whole protocol through the real codec and DBC; faults come from the ECU's
+own fault injection, and what is on the bus is checked with an independent bus object (a
+sniffer) on the same channel. Laps run as fast as the ECU can go (time_scale 0) unless the test
+needs time to act mid-lap.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import subprocess
+import sys
+import threading
+import time
+from contextlib import asynccontextmanager
+
+import can
+import numpy as np
+import pytest
+
+from dbc import AbortReason, Codec, NackReason, quantise
+from hil_bridge.client import (
+    AckTimeout,
+    EcuClient,
+    NoConfirmedSet,
+    ParamRejected,
+    SyncEcuClient,
+)
+from hil_bridge.embedded import embedded_car
+from hil_bridge.envelope import Envelope, EnvelopeError
+from hil_bridge.mcap_log import EventKind, McapLogReader, McapLogWriter
+from hil_bridge.recorder import LapRecorder
+from sim_ecu.controller import to_normalised, to_physical
+from sim_ecu.faults import FaultInjection
+from sim_ecu.lap import simulate_laps
+from sim_ecu.scenarios import get_scenario
+
+GOOD = [0.5, 0.1, 0.5, 0.5, 0.3, 0.05]  # completes a test-vehicle lap
+FAILING = [0.5] * 6  # leaves the path by > 3 m after about 12.5 s
+
+
+class Sniffer:
+    """An independent node on the channel: records (monotonic arrival time, frame)."""
+
+    def __init__(self, channel: str) -> None:
+        self.bus = can.Bus(interface="virtual", channel=channel)
+        self.frames: list[tuple[float, can.Message]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            msg = self.bus.recv(0.05)
+            if msg is not None:
+                self.frames.append((time.monotonic(), msg))
+
+    def ids(self, arbitration_id: int) -> list[tuple[float, can.Message]]:
+        return [(t, m) for t, m in self.frames if m.arbitration_id == arbitration_id]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.bus.shutdown()
+
+
+@asynccontextmanager
+async def connected(faults: FaultInjection = FaultInjection(), *, time_scale: float = 0.0,
+                    sniff: bool = False, **client_kwargs):
+    with embedded_car("test-vehicle", time_scale, faults=faults) as car:
+        sniffer = Sniffer(car.channel) if sniff else None
+        client = EcuClient(car.bus, **client_kwargs)
+        await client.start()
+        try:
+            yield client, car, sniffer
+        finally:
+            await client.close()
+            if sniffer:
+                sniffer.close()
+
+
+def simulated_cost(theta_normalised) -> float:
+    sc = get_scenario("test-vehicle")
+    res = simulate_laps(np.array([theta_normalised]), sc.params, effects=sc.effects)
+    return float(res.cost[0])
+
+
+@pytest.fixture(scope="module")
+def clean_cost() -> float:
+    """J of the GOOD θ as the ECU applies it (quantised to the DBC resolution)."""
+    applied = quantise(to_physical(np.array(GOOD)).tolist())
+    return simulated_cost(np.clip(to_normalised(np.array(applied)), 0, 1))
+
+
+async def test_completed_lap_scores_like_the_simulation_and_is_logged(tmp_path, clean_cost):
+    path = tmp_path / "lap.mcap"
+    with McapLogWriter(path) as log:
+        async with connected(log=log) as (client, car, _):
+            written = await client.write_params(GOOD)
+            assert written.attempts == 1 and client.confirmed == written
+            health = client.health
+            seen = []
+            result = await client.run_lap(on_sample=seen.append)
+            health_after = client.health
+    assert result.status == "completed", result.reason
+    assert result.cost == pytest.approx(clean_cost, rel=1e-3)
+    assert result.n_samples == len(seen) == car.ecu.stats.samples_sent
+    assert [s.k for s in seen] == list(range(result.n_samples))
+    assert result.set_id == written.set_id and result.stats.lost_samples == 0
+    assert health.ecu_mode == "NORMAL" and health.ecu_heartbeat_age_s < 0.3
+    assert health_after.ecu_active_set_id == written.set_id
+    assert health_after.ecu_lap_state == "COMPLETED"
+
+    reader = McapLogReader(path)
+    kinds = [e.kind for e in reader.events()]
+    for kind in (EventKind.PARAM_WRITE, EventKind.PARAM_ACK, EventKind.LAP_ARM,
+                 EventKind.LAP_START, EventKind.LAP_END):
+        assert kind in kinds
+    end = [e for e in reader.events() if e.kind is EventKind.LAP_END][-1]
+    assert end.data["cost"] == result.cost
+    assert reader.report.complete
+    # replay: the raw frames of the log, decoded again, give exactly the live J
+    codec, rec = Codec(), LapRecorder()
+    sent_by_tool = 0
+    for frame in reader.frames():
+        if not frame.is_rx:
+            sent_by_tool += 1
+            continue
+        decoded = codec.decode(frame)
+        if decoded is not None:
+            rec.feed(decoded.name, decoded.signals, frame.timestamp)
+    assert sent_by_tool >= 6  # PARAM_SET_A/B/C, ARM, START, heartbeats
+    assert rec.result("completed", lap_time=result.lap_time).cost == result.cost
+
+
+@pytest.mark.parametrize(
+    "faults", [FaultInjection(wrong_crc_sets=1), FaultInjection(unanswered_sets=1)],
+    ids=["wrong-ack-crc", "lost-ack"],
+)
+async def test_a_bad_or_missing_ack_is_retried_with_a_new_set_id(faults):
+    async with connected(faults, sniff=True, ack_timeout=0.1) as (client, car, sniffer):
+        written = await client.write_params(GOOD)
+        await asyncio.sleep(0.05)
+    codec = Codec()
+    set_ids = [codec.decode(m).signals["set_id"] for _, m in sniffer.ids(0x200)]
+    assert written.attempts == 2
+    assert len(set_ids) == 2 and set_ids[0] != set_ids[1]
+    assert set_ids[-1] == written.set_id == car.ecu.active_set_id
+
+
+async def test_no_valid_ack_after_all_retries_leaves_no_confirmed_set():
+    faults = FaultInjection(unanswered_sets=5)
+    async with connected(faults, ack_timeout=0.05, retries=2) as (client, _, _):
+        with pytest.raises(AckTimeout, match="after 3 attempts"):
+            await client.write_params(GOOD)
+        assert client.confirmed is None
+        with pytest.raises(NoConfirmedSet):
+            await client.run_lap()
+
+
+async def test_a_rejected_set_is_not_retried():
+    async with connected(FaultInjection(nack_sets=1), sniff=True) as (client, _, sniffer):
+        with pytest.raises(ParamRejected) as info:
+            await client.write_params(GOOD)
+        await asyncio.sleep(0.05)
+    assert info.value.reason is NackReason.INTERNAL
+    assert len(sniffer.ids(0x200)) == 1
+
+
+async def test_envelope_refusal_sends_nothing():
+    narrow = Envelope.from_mapping({"k_p": [0.0, 0.02]})
+    async with connected(sniff=True, envelope=narrow) as (client, _, sniffer):
+        with pytest.raises(EnvelopeError, match="k_p = 0.04"):
+            await client.write_params(GOOD)  # k_p = 0.5 · 0.08
+        await asyncio.sleep(0.05)
+    assert not [m for _, m in sniffer.frames if 0x200 <= m.arbitration_id <= 0x202]
+
+
+async def test_abort_mid_lap_is_on_the_bus_at_once_and_ends_the_lap():
+    async with connected(time_scale=10.0, sniff=True) as (client, car, sniffer):
+        await client.write_params(GOOD)
+        called: list[float] = []
+
+        def on_sample(sample):
+            if sample.k == 100 and not called:
+                called.append(time.monotonic())
+                asyncio.get_running_loop().create_task(client.abort())
+
+        result = await client.run_lap(on_sample=on_sample)
+        await asyncio.sleep(0.05)
+    assert result.status == "aborted" and result.reason == "OPERATOR"
+    aborts = [(t, m) for t, m in sniffer.ids(0x100) if (m.data[1] >> 4) == 3]
+    assert len(aborts) == 1
+    latency = aborts[0][0] - called[0]
+    print(f"abort: frame seen by an independent node {latency * 1e3:.2f} ms after the call")
+    assert latency < 0.020
+    assert 100 <= result.n_samples < 130  # telemetry stopped right after the abort
+    assert car.ecu.stats.last_lap_samples < 130
+
+
+async def test_deviation_beyond_3_m_fails_the_lap(clean_cost):
+    async with connected() as (client, _, _):
+        await client.write_params(FAILING)
+        result = await client.run_lap()
+    assert result.status == "failed" and result.reason == "DEVIATION_LIMIT"
+    assert result.cost is None and result.max_abs_e_y > 3.0
+    assert abs(result.e_y[-1]) > 3.0  # the failing sample itself arrived
+
+
+@pytest.mark.parametrize(
+    "faults, status, check",
+    [
+        (FaultInjection(drop=[500]), "invalid", lambda s: s.lost_samples == 1),
+        (FaultInjection(corrupt=[500]), "invalid", lambda s: s.crc_errors == 3),
+        (FaultInjection(duplicate=[500, 501]), "completed", lambda s: s.duplicate_frames == 6),
+        (FaultInjection(reorder=[500]), "completed", lambda s: s.out_of_order == 3),
+    ],
+    ids=["drop", "corrupt", "duplicate", "reorder"],
+)
+async def test_injected_telemetry_faults_are_detected(faults, status, check, clean_cost):
+    async with connected(faults) as (client, _, _):
+        await client.write_params(GOOD)
+        result = await client.run_lap()
+    assert result.status == status, result.reason
+    assert check(result.stats), result.stats
+    if status == "completed":
+        assert result.cost == pytest.approx(clean_cost, rel=1e-3)
+    else:
+        assert result.cost is None
+
+
+async def test_error_frames_are_counted_and_do_not_spoil_the_lap():
+    async with connected(FaultInjection(error_frames=[10, 20])) as (client, _, _):
+        await client.write_params(GOOD)
+        result = await client.run_lap()
+        assert client.health.error_frames == 2
+    assert result.status == "completed"
+
+
+async def test_a_silent_ecu_ends_the_lap_with_error_and_an_abort():
+    async with connected(FaultInjection(silent_from=300), sniff=True) as (client, _, sniffer):
+        await client.write_params(GOOD)
+        t0 = time.monotonic()
+        result = await client.run_lap()
+        elapsed = time.monotonic() - t0
+        await asyncio.sleep(0.05)
+    assert result.status == "error" and "silent" in result.reason
+    assert result.n_samples == 300
+    assert 1.0 < elapsed < 2.0
+    reasons = [m.data[3] for _, m in sniffer.ids(0x100) if (m.data[1] >> 4) == 3]
+    assert reasons == [int(AbortReason.TOOL_ERROR)]
+
+
+async def test_a_receive_error_does_not_stop_reception():
+    async with connected() as (client, car, _):
+        real = car.bus._recv_internal
+        calls = {"n": 0}
+
+        def flaky(timeout):
+            calls["n"] += 1
+            if calls["n"] == 1:
+                raise can.CanOperationError("simulated receive failure")
+            return real(timeout)
+
+        car.bus._recv_internal = flaky
+        await asyncio.sleep(0.3)
+        assert client.health.rx_errors == 1
+        assert "simulated receive failure" in client.health.last_error
+        written = await client.write_params(GOOD)  # reception works again
+        assert written.attempts == 1
+
+
+def test_sync_client_runs_a_lap_and_aborts_from_another_thread():
+    with embedded_car("test-vehicle", 20.0) as car, SyncEcuClient(car.bus) as client:
+        client.write_params(GOOD)
+        timer = threading.Timer(0.3, client.abort, args=(AbortReason.TOOL_SAFETY,))
+        timer.start()
+        result = client.run_lap()
+        timer.join()
+    assert result.status == "aborted" and result.reason == "TOOL_SAFETY"
+    assert 0 < result.n_samples < 3000
+
+
+def test_importing_the_client_does_not_import_torch():
+    code = "import sys, hil_bridge.client, hil_bridge.embedded; print('torch' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "False"
