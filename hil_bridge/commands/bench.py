@@ -88,18 +88,43 @@ def run_optima(args: argparse.Namespace) -> int:
                                   progress=lambda m: print("  " + m, file=sys.stderr, flush=True))
         result[n]["command"] = f"{COMMAND} --scenarios {n} --log2-n {args.log2_n}"
         out.write_text(json.dumps(result, indent=2) + "\n")
+    add_fidelity_gap(result)
     if not args.json:
         print(optima_table(result))
     write_result(args, result)
     return 0
 
 
+def add_fidelity_gap(result: dict) -> None:
+    """For each perturbed scenario: the NOMINAL cost at its optimum θ* (≥ nominal J* when the
+    optima differ) and the largest shift of θ* against the nominal θ* (the paper's Tab. 2)."""
+    import numpy as np
+
+    from sim_ecu.optima import cost_at
+
+    if "nominal" not in result:
+        return
+    th0 = np.array(result["nominal"]["theta"])
+    for name, r in result.items():
+        if name == "nominal" or name.startswith("_"):
+            continue
+        j_nom = cost_at("nominal", r["theta"])
+        r["fidelity_gap"] = {
+            "nominal_cost_at_this_optimum": j_nom,
+            "excess_over_nominal_j_star": j_nom - result["nominal"]["cost"],
+            "max_abs_theta_shift": float(np.max(np.abs(np.array(r["theta"]) - th0))),
+        }
+
+
 def optima_table(result: dict) -> str:
     """The optima as a table like the paper's Tab. 2."""
-    head = f"{'':14s}" + "".join(f"{'θ' + str(i + 1):>7s}" for i in range(6)) + f"{'J*':>9s}"
+    head = (f"{'':14s}" + "".join(f"{'θ' + str(i + 1):>7s}" for i in range(6)) + f"{'J*':>9s}"
+            + f"{'J_nom(θ*)':>11s}{'max Δθ':>8s}")
     rows = [head, "-" * len(head)]
     for name, r in result.items():
         if name.startswith("_"):
             continue
-        rows.append(f"{name:14s}" + "".join(f"{v:7.2f}" for v in r["theta"]) + f"{r['cost']:9.4f}")
+        gap = r.get("fidelity_gap")
+        tail = f"{gap['nominal_cost_at_this_optimum']:11.4f}{gap['max_abs_theta_shift']:8.2f}" if gap else ""
+        rows.append(f"{name:14s}" + "".join(f"{v:7.2f}" for v in r["theta"]) + f"{r['cost']:9.4f}" + tail)
     return "\n".join(rows)
