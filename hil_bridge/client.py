@@ -11,8 +11,11 @@ handled here, not left to callers:
 - the Notifier's reader thread dies on the first receive error unless a listener handles it:
   ours does (counted, throttled, reported in ``health``), and a supervisor task replaces a
   Notifier whose thread died anyway;
-- a cyclic send task stops on its first send error: the heartbeat is an asyncio task of our own
-  that counts send errors and keeps going;
+- a cyclic send task stops on its first send error: the tool heartbeat is a thread of our own
+  that counts send errors and keeps going. It is a thread, not a loop task, so that a loop
+  busy for 100 ms (a telemetry burst, a console redraw, GIL contention) does not cost the
+  ECU's 200 ms heartbeat timeout and abort a lap on the track; it is gated on the loop being
+  alive (a loop stuck for more than ``LOOP_STALE_S`` stops it, so the ECU falls back);
 - the frame handler never lets an exception escape into the Notifier.
 
 Safety rules the client enforces whatever its caller does: θ outside the safe envelope is
@@ -36,7 +39,7 @@ import threading
 import time
 from collections.abc import Callable, Coroutine, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Any, TypeVar
+from typing import Any, Self, TypeVar
 
 import can
 import numpy as np
@@ -80,7 +83,9 @@ SEND_TIMEOUT_S = 0.05
 _WATCH_PERIOD_S = 0.02
 #: Frames handled per loop callback: bounds how long a telemetry burst delays the loop's timers.
 DRAIN_BATCH = 128
-_SUPERVISE_PERIOD_S = 0.25
+_SUPERVISE_PERIOD_S = 0.05
+#: The heartbeat thread stops beating when the event loop has not ticked for this long.
+LOOP_STALE_S = 1.0
 
 _RETRIED_NACKS = (NackReason.INCOMPLETE, NackReason.TIMEOUT)
 _ARM_REFUSALS = (LapReason.NO_CONFIRMED_SET, LapReason.HEARTBEAT_LOST, LapReason.NOT_ARMED)
@@ -142,6 +147,7 @@ class BridgeHealth:
     error_frames: int
     tx_errors: int
     rx_errors: int
+    heartbeats_skipped: int  # beats withheld because the event loop was stuck
     handler_errors: int
     notifier_restarts: int
     last_error: str | None
@@ -264,6 +270,10 @@ class EcuClient:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._notifier: can.Notifier | None = None
         self._tasks: list[asyncio.Task[None]] = []
+        self._hb_thread: threading.Thread | None = None
+        self._hb_stop = threading.Event()
+        self._loop_tick = 0.0
+        self._hb_skipped = 0
         self._closed = False
         self._confirmed: WriteResult | None = None
         self._next_id = 1
@@ -293,10 +303,13 @@ class EcuClient:
             raise ClientStateError("EcuClient already started")
         self._loop = asyncio.get_running_loop()
         self._notifier = can.Notifier(self.bus, [_Listener(self)])
-        self._tasks = [
-            asyncio.create_task(self._heartbeat(), name="hil-tool-heartbeat"),
-            asyncio.create_task(self._supervise(), name="hil-notifier-supervisor"),
-        ]
+        self._loop_tick = time.monotonic()
+        self._tasks = [asyncio.create_task(self._supervise(), name="hil-client-supervisor")]
+        self._hb_stop.clear()
+        self._hb_thread = threading.Thread(
+            target=self._heartbeat, name="hil-tool-heartbeat", daemon=True
+        )
+        self._hb_thread.start()
 
     async def close(self) -> None:
         """Stop heartbeat and reception (a running lap is aborted first). Idempotent."""
@@ -306,6 +319,9 @@ class EcuClient:
         if self._lap is not None:
             self._safe_abort(AbortReason.SHUTDOWN)
         self._closed = True
+        self._hb_stop.set()
+        if self._hb_thread is not None:
+            self._hb_thread.join(1.0)
         for task in self._tasks:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
@@ -314,7 +330,7 @@ class EcuClient:
         if self.log is not None:
             self.log.flush()
 
-    async def __aenter__(self) -> EcuClient:
+    async def __aenter__(self) -> Self:
         await self.start()
         return self
 
@@ -348,23 +364,28 @@ class EcuClient:
         if self.log is not None:
             self.log.log_event(kind, data)
 
-    async def _heartbeat(self) -> None:
+    def _heartbeat(self) -> None:
+        """Heartbeat thread: HB_TOOL every period while the event loop is alive."""
         next_at = time.monotonic()
-        while True:
-            try:
-                self._send(self.codec.encode("HB_TOOL"))
-            except can.CanError:
-                pass  # counted in _send; the next beat tries again
-            next_at += self.heartbeat_period
+        while not self._hb_stop.wait(max(0.0, next_at - time.monotonic())):
             now = time.monotonic()
-            if next_at < now:  # the loop was blocked: do not burst to catch up
-                next_at = now
-            await asyncio.sleep(next_at - now)
+            if now - self._loop_tick > LOOP_STALE_S:
+                self._hb_skipped += 1  # the application hangs: let the ECU fall back
+            else:
+                try:
+                    self._send(self.codec.encode("HB_TOOL"))
+                except can.CanError:
+                    pass  # counted in _send; the next beat tries again
+            next_at += self.heartbeat_period
+            if next_at < now:  # we were not scheduled for a while: do not burst to catch up
+                next_at = now + self.heartbeat_period
 
     async def _supervise(self) -> None:
-        """Replace a Notifier whose reader thread died (python-can gives no callback for it)."""
+        """Tick the loop-alive stamp; replace a Notifier whose reader thread died (python-can
+        gives no callback for that)."""
         while True:
             await asyncio.sleep(_SUPERVISE_PERIOD_S)
+            self._loop_tick = time.monotonic()
             notifier = self._notifier
             if notifier is None or self._closed or _reader_alive(notifier):
                 continue
@@ -395,7 +416,7 @@ class EcuClient:
                 return
             try:
                 self._on_frame(msg)
-            except Exception as exc:  # a handler bug must not stop reception
+            except Exception as exc:  # noqa: BLE001 - a handler bug must not stop reception
                 self._handler_errors += 1
                 self._last_error = f"frame handler: {exc!r}"
         if inbox and not self._drain_scheduled:
@@ -448,7 +469,7 @@ class EcuClient:
         if sample is not None and lap.on_sample is not None:
             try:
                 lap.on_sample(sample)
-            except Exception as exc:
+            except Exception as exc:  # noqa: BLE001 - any callback failure ends the lap safely
                 self._safe_abort(AbortReason.TOOL_ERROR)
                 lap.finish(_End("error", f"on_sample raised {exc!r}"))
 
@@ -466,7 +487,9 @@ class EcuClient:
                 if not lap.armed.done():
                     lap.armed.set_result(None)
             elif state == LapState.IDLE and reason in _ARM_REFUSALS:
-                lap.refusal, lap.refusal_at = _name(LapReason, reason), now
+                if lap.refusal is None:  # the first refusal starts the wait, repeats do not
+                    lap.refusal_at = now
+                lap.refusal = _name(LapReason, reason)
             elif state == LapState.ABORTED and lap.abort_reason is not None:
                 lap.finish(_End("aborted", _name(LapReason, reason), lap_time))
             return
@@ -717,6 +740,7 @@ class EcuClient:
             error_frames=self._error_frames,
             tx_errors=self._tx_errors,
             rx_errors=self._rx_errors,
+            heartbeats_skipped=self._hb_skipped,
             handler_errors=self._handler_errors,
             notifier_restarts=self._notifier_restarts,
             last_error=self._last_error,
@@ -794,7 +818,7 @@ class SyncEcuClient:
     def health(self) -> BridgeHealth:
         return self.client.health
 
-    def __enter__(self) -> SyncEcuClient:
+    def __enter__(self) -> Self:
         return self.start()
 
     def __exit__(self, *exc: object) -> None:

@@ -32,7 +32,7 @@ from hil_bridge.envelope import Envelope, EnvelopeError
 from hil_bridge.mcap_log import EventKind, McapLogReader, McapLogWriter
 from hil_bridge.recorder import LapRecorder
 from sim_ecu.controller import to_normalised, to_physical
-from sim_ecu.faults import FaultInjection
+from sim_ecu.faults import NO_FAULTS, FaultInjection
 from sim_ecu.lap import simulate_laps
 from sim_ecu.scenarios import get_scenario
 
@@ -66,7 +66,7 @@ class Sniffer:
 
 
 @asynccontextmanager
-async def connected(faults: FaultInjection = FaultInjection(), *, time_scale: float = 0.0,
+async def connected(faults: FaultInjection = NO_FAULTS, *, time_scale: float = 0.0,
                     sniff: bool = False, **client_kwargs):
     with embedded_car("test-vehicle", time_scale, faults=faults) as car:
         sniffer = Sniffer(car.channel) if sniff else None
@@ -286,3 +286,31 @@ def test_importing_the_client_does_not_import_torch():
     code = "import sys, hil_bridge.client, hil_bridge.embedded; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
+
+
+async def test_a_stuck_event_loop_stops_the_heartbeat_and_the_ecu_falls_back():
+    async with connected() as (client, car, _):
+        await client.write_params(GOOD)
+        time.sleep(1.4)  # noqa: ASYNC251 - the application blocks its own loop on purpose
+        await asyncio.sleep(0.3)  # loop back: heartbeats resume, the ECU reports the fallback
+        health = client.health
+        assert health.heartbeats_skipped >= 1
+        assert car.ecu.active_set_id == 0  # the ECU applied its safe set
+        result = await client.run_lap()  # the confirmed set is gone on the ECU: it refuses
+    assert result.status == "error" and "NO_CONFIRMED_SET" in result.reason
+
+
+async def test_the_bridge_fails_and_aborts_a_lap_beyond_3_m_the_ecu_does_not_report():
+    """An ECU whose own deviation limit is off (here: the SimEcu's set to 100 m) keeps driving;
+    the bridge sees |e_y| > 3 m in the telemetry, fails the lap and aborts it itself."""
+    from sim_ecu.lap import LapSetup
+
+    async with connected(sniff=True) as (client, car, sniffer):
+        car.ecu._setup = LapSetup(fail_e_y=100.0)  # the only knob: a misconfigured ECU
+        await client.write_params(FAILING)
+        result = await client.run_lap()
+        await asyncio.sleep(0.05)
+    assert result.status == "failed" and "bridge" in result.reason
+    assert result.cost is None and result.max_abs_e_y > 3.0
+    reasons = [m.data[3] for _, m in sniffer.ids(0x100) if (m.data[1] >> 4) == 3]
+    assert reasons == [int(AbortReason.TOOL_SAFETY)]

@@ -85,7 +85,7 @@ def test_completed_lap_through_the_codec_scores_like_the_simulation(lap):
 
 
 def test_arrival_order_does_not_change_the_lap_only_the_counts(lap):
-    samples, lap_time, _, length = lap
+    samples, _, _, length = lap
     frames = frames_of(samples[:400], length)
     in_order = LapRecorder()
     feed_frames(in_order, frames)
@@ -93,7 +93,7 @@ def test_arrival_order_does_not_change_the_lap_only_the_counts(lap):
     # order, but never with its previous E2E counter (which the codec would drop as a repeat)
     shuffled = [f for i in range(0, len(frames), 9) for f in reversed(frames[i : i + 9])]
     rec = LapRecorder()
-    rx, _ = feed_frames(rec, shuffled)
+    feed_frames(rec, shuffled)
     a = in_order.result("completed", lap_time=None)
     b = rec.result("completed", lap_time=None)
     assert b.status == "completed"
@@ -157,7 +157,7 @@ def test_the_lap_time_bound_never_invents_a_lost_sample(lap):
 
 
 def test_duplicates_are_counted_and_do_not_change_j(lap):
-    samples, lap_time, _, length = lap
+    samples, _, _, length = lap
     frames = frames_of(samples[:300], length)
     ref = LapRecorder()
     feed_frames(ref, frames)

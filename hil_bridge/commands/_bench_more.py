@@ -33,6 +33,22 @@ def register(bsub, common) -> None:
     reg.add_argument("--seed", type=int, default=0)
     common(reg, "regret.json", run_regret)
 
+    br = bsub.add_parser("bridge", help="telemetry rate with zero loss, latency, abort latency")
+    common(br, "bridge.json", run_bridge)
+
+
+def run_bridge(args: argparse.Namespace) -> int:
+    from hil_bridge.bench_bridge import run_bridge_bench
+    from hil_bridge.commands.bench import write_result
+
+    res = run_bridge_bench()
+    if not args.json:
+        print(f"max rate with zero loss {res['max_rate_hz_zero_loss']:.0f} frames/s, latency p50 "
+              f"{res['latency_p50_ms']:.3f} ms p99 {res['latency_p99_ms']:.3f} ms, abort "
+              f"{res['abort_latency_ms']:.2f} ms")
+    write_result(args, res)
+    return 0
+
 
 def run_latency(args: argparse.Namespace) -> int:
     from hil_bridge.commands.bench import write_result

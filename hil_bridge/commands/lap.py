@@ -111,7 +111,9 @@ def run(args: argparse.Namespace) -> int:
         if not args.json:
             print(f"{where}: set {written.set_id} confirmed after {written.attempts} "
                   f"attempt(s); driving the lap …", file=sys.stderr)
-        result = client.run_lap(on_sample=_progress_view(), timeout=args.timeout)
+        on_sample, finish_progress = _progress_view()
+        result = client.run_lap(on_sample=on_sample, timeout=args.timeout)
+        finish_progress()
 
     row = result.summary()
     if result.status == "failed":
@@ -126,9 +128,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _progress_view():
-    """on_sample callback drawing a progress line on a terminal (nothing otherwise)."""
+    """(on_sample callback, finish) drawing a progress line on a terminal; (None, no-op)
+    when stderr is not a terminal."""
     if not sys.stderr.isatty():
-        return None
+        return None, lambda: None
     from hil_bridge.progress import ProgressLine
 
     line = ProgressLine(100, "lap")
@@ -140,7 +143,11 @@ def _progress_view():
             last[0] = pct
             line.update(pct, f"e_y {sample.e_y:+.3f} m  v {sample.speed:.1f} m/s")
 
-    return on_sample
+    def finish() -> None:
+        if last[0] >= 0:
+            line.update(100, "")  # ends the line
+
+    return on_sample, finish
 
 
 def _print_result(row: dict) -> None:

@@ -1,0 +1,58 @@
+"""`hil-tune console`: the operator TUI for a stage-2 session (simulated car by default)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+from hil_bridge.errors import UserError
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "console",
+        help="the operator console (TUI) for a tuning session",
+        description="Run a stage-2 tuning session from the keyboard: propose θ, write it to the "
+        "ECU, drive laps, abort, mark outcomes. With no --interface the simulated car "
+        "(test-vehicle) runs on an in-process virtual bus. Keys: n next proposal, w write θ "
+        "(y confirms), s start lap, a abort, f/d failure/discard after an abort, b baseline, "
+        "q quit.",
+    )
+    p.add_argument("--session", default="session.db", metavar="F.db",
+                   help="session file (default ./session.db; created if missing)")
+    p.add_argument("--interface", help="python-can interface of a real bus (e.g. socketcan)")
+    p.add_argument("--channel", help="channel of that bus (e.g. can0)")
+    p.add_argument("--time-scale", type=float, default=1.0, metavar="X",
+                   help="embedded car only: lap speed-up (1 = real time, 0 = as fast as possible)")
+    p.add_argument("--scenario", default="test-vehicle",
+                   help="embedded car only: the simulated car (default test-vehicle)")
+    p.set_defaults(func=run)
+
+
+def check_args(args: argparse.Namespace) -> Path:
+    """The session path, or UserError for arguments that cannot work together."""
+    from hil_bridge.cliargs import check_scenario
+
+    if (args.interface is None) != (args.channel is None):
+        raise UserError("--interface and --channel go together (or give neither for the "
+                        "embedded simulated car)")
+    if not (math.isfinite(args.time_scale) and args.time_scale >= 0):
+        raise UserError(f"--time-scale must be a number >= 0, got {args.time_scale}")
+    check_scenario(args.scenario)
+    path = Path(args.session)
+    if path.exists() and not path.is_file():
+        raise UserError(f"--session {path} is not a file")
+    if not path.exists() and not path.parent.is_dir():
+        raise UserError(f"--session: directory {str(path.parent)!r} does not exist")
+    return path
+
+
+def run(args: argparse.Namespace) -> int:
+    path = check_args(args)
+    from hil_bridge.console import ConsoleApp
+
+    app = ConsoleApp(path, interface=args.interface, channel=args.channel,
+                     time_scale=args.time_scale, scenario=args.scenario)
+    code = app.run()
+    return int(code or 0)

@@ -1,0 +1,146 @@
+"""Work the console keeps off its UI event loop: the ECU client, and the model fit.
+
+Textual renders on its event loop, and one screen update with live plots can take tens of
+milliseconds (more on a loaded machine). The ECU drops to its safe set when the tool's
+heartbeat is late by 200 ms, so the client must never wait for a render: it runs on an event
+loop of its own in a background thread (:class:`BackgroundClient`), like
+:class:`hil_bridge.client.SyncEcuClient`, but awaitable from the UI's loop. Abort still goes
+straight out from the caller's thread (``EcuClient.abort_now`` is thread-safe).
+
+The session's SQLite connection belongs to the UI thread, while a model fit takes seconds:
+:class:`PrecomputedProposer` fits in a worker thread and hands the result to
+``Session.propose`` on the UI thread.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hashlib
+import threading
+from collections.abc import Callable, Coroutine
+from typing import Any, TypeVar
+
+import numpy as np
+
+from dbc import AbortReason
+
+T = TypeVar("T")
+
+#: Longest the UI thread waits for the client's loop to take a log hand-over (it takes ~ms).
+_HANDOVER_TIMEOUT_S = 2.0
+
+
+class BackgroundClient:
+    """An :class:`~hil_bridge.client.EcuClient` on its own loop thread, awaitable from another
+    loop. Offers what :mod:`hil_bridge.workflow` and the console use: ``write_params``,
+    ``run_lap``, ``abort``, ``log``, ``health``, ``confirmed``. ``on_sample`` callbacks of
+    ``run_lap`` run in the client's thread. Cancelling an awaiting ``run_lap`` cancels the lap
+    (the client then aborts it with reason SHUTDOWN)."""
+
+    def __init__(self, bus: Any, **client_kwargs: Any) -> None:
+        from hil_bridge.client import EcuClient
+
+        self.client = EcuClient(bus, **client_kwargs)
+        self._loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self._loop.run_forever, name="hil-console-ecu",
+                                        daemon=True)
+        self._thread.start()
+        self._closed = False
+
+    def _on_loop(self, coro: Coroutine[Any, Any, T]) -> asyncio.Future[T]:
+        return asyncio.wrap_future(asyncio.run_coroutine_threadsafe(coro, self._loop))
+
+    async def start(self) -> None:
+        await self._on_loop(self.client.start())
+
+    async def close(self) -> None:
+        """Close the client (aborting a running lap) and stop its thread. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            await self._on_loop(self.client.close())
+        finally:
+            self._loop.call_soon_threadsafe(self._loop.stop)
+            await asyncio.to_thread(self._thread.join, 5.0)
+            self._loop.close()
+
+    async def write_params(self, theta_normalised: Any) -> Any:
+        return await self._on_loop(self.client.write_params(theta_normalised))
+
+    async def run_lap(self, **kwargs: Any) -> Any:
+        return await self._on_loop(self.client.run_lap(**kwargs))
+
+    def abort_now(self, reason: int = AbortReason.OPERATOR) -> None:
+        """LAP_CMD ABORT on the bus before this returns, from the calling thread."""
+        self.client.abort_now(reason)
+
+    async def abort(self, reason: int = AbortReason.OPERATOR) -> None:
+        self.abort_now(reason)
+
+    @property
+    def log(self) -> Any:
+        return self.client.log
+
+    @log.setter
+    def log(self, writer: Any) -> None:
+        """Swap the MCAP log between two frames of the client's loop, so that a log closed right
+        after the swap (``workflow.detach_lap_log``) is never written to again."""
+
+        async def swap() -> None:
+            self.client.log = writer
+
+        if self._closed or not self._thread.is_alive():
+            self.client.log = writer
+            return
+        asyncio.run_coroutine_threadsafe(swap(), self._loop).result(_HANDOVER_TIMEOUT_S)
+
+    @property
+    def health(self) -> Any:
+        return self.client.health
+
+    @property
+    def confirmed(self) -> Any:
+        return self.client.confirmed
+
+
+class PrecomputedProposer:
+    """Lets the model fit run in a thread while ``Session.propose`` runs on the UI thread.
+
+    ``prepare`` (in a thread) computes the proposal for the data and seed the session will use;
+    the session then calls this object as its proposer and gets that result. If the session
+    asks with other data or another seed, the proposal is computed afresh: never a stale one.
+    """
+
+    def __init__(self, compute: Callable[..., Any] | None = None) -> None:
+        self._compute = compute or _propose_next
+        self._ready: tuple[str, Any] | None = None
+
+    @staticmethod
+    def _key(X_lf: Any, Y_lf: Any, X_hf: Any, Y_hf: Any, **kwargs: Any) -> str:
+        h = hashlib.sha256()
+        for a in (X_lf, Y_lf, X_hf, Y_hf):
+            h.update(np.ascontiguousarray(a, dtype=float).tobytes())
+            h.update(b"|")
+        h.update(repr(sorted(kwargs.items())).encode())
+        return h.hexdigest()
+
+    def prepare(self, X_lf: Any, Y_lf: Any, X_hf: Any, Y_hf: Any, **kwargs: Any) -> None:
+        result = self._compute(X_lf, Y_lf, X_hf, Y_hf, **kwargs)
+        self._ready = (self._key(X_lf, Y_lf, X_hf, Y_hf, **kwargs), result)
+
+    def __call__(self, X_lf: Any, Y_lf: Any, X_hf: Any, Y_hf: Any, **kwargs: Any) -> Any:
+        ready, self._ready = self._ready, None
+        if ready is not None and ready[0] == self._key(X_lf, Y_lf, X_hf, Y_hf, **kwargs):
+            return ready[1]
+        return self._compute(X_lf, Y_lf, X_hf, Y_hf, **kwargs)
+
+
+def _propose_next(X_lf: Any, Y_lf: Any, X_hf: Any, Y_hf: Any, **kwargs: Any) -> Any:
+    """The tuner's proposer, with torch on one thread (the machine is shared with the car)."""
+    import torch
+
+    from tuner.propose import propose_next
+
+    torch.set_num_threads(1)
+    return propose_next(X_lf, Y_lf, X_hf, Y_hf, **kwargs)
