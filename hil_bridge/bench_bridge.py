@@ -66,21 +66,23 @@ def _telemetry_frames(n: int) -> list[can.Message]:
     return frames
 
 
-def _send_paced(bus: can.BusABC, frames: list[can.Message], rate: float) -> float:
+def _send_paced(bus: can.BusABC, frames: list[can.Message], rate: float, slack: float = 0.002) -> float:
     """Send ``frames`` at ``rate`` per second (frames overdue after a late wake-up go at once);
-    returns the achieved rate."""
+    returns the achieved rate. It sleeps only when more than ``slack`` ahead: sleeps on a loaded
+    machine overshoot by about a millisecond, so sleeping per frame would cap the rate at the
+    sleep granularity rather than measure the receiver (frames then go in short bursts)."""
     t0 = time.perf_counter()
     for i, frame in enumerate(frames):
         due = t0 + i / rate
         now = time.perf_counter()
-        if now < due:
+        if due - now > slack:
             time.sleep(due - now)  # never spin: a spinning sender holds the GIL for 5 ms slices
         bus.send(frame)
     elapsed = time.perf_counter() - t0
     return (len(frames) - 1) / elapsed if elapsed > 0 else float("inf")
 
 
-async def _stream(rate: float, seconds: float) -> dict[str, Any]:
+async def _stream(rate: float, seconds: float, slack: float = 0.002) -> dict[str, Any]:
     channel = f"hil-bench-{uuid.uuid4().hex[:10]}"
     tx = can.Bus(interface="virtual", channel=channel)
     rx = can.Bus(interface="virtual", channel=channel)
@@ -93,7 +95,7 @@ async def _stream(rate: float, seconds: float) -> dict[str, Any]:
         client.codec = Codec()
         client.latencies.clear()
         frames = _telemetry_frames(int(rate * seconds))
-        achieved = await asyncio.to_thread(_send_paced, tx, frames, rate)
+        achieved = await asyncio.to_thread(_send_paced, tx, frames, rate, slack)
         last_sent = time.time()
         deadline = time.monotonic() + 2.0
         while client.codec.stats.decoded < len(frames) and time.monotonic() < deadline:
@@ -174,7 +176,7 @@ async def _bench() -> dict[str, Any]:
         if not step["sustained"]:
             break
         best = rate
-    latency = await _stream(LATENCY_RATE_HZ, LATENCY_S)
+    latency = await _stream(LATENCY_RATE_HZ, LATENCY_S, slack=0.0)  # one frame at a time
     aborts = await _abort_latencies(ABORT_REPEATS)
     return {
         "max_rate_hz_zero_loss": best,
