@@ -274,11 +274,15 @@ class SimEcu:
             self._shut_down()
 
     def _turn(self, now: float) -> None:
-        """One pass of the loop: supervise, periodic frames, at most one lap sample, receive."""
-        self._supervise_heartbeat(now)
+        """One pass of the loop: periodic frames, at most one lap sample, receive, supervise.
+
+        The heartbeat is supervised only after the receive queue is drained: if this thread was
+        not scheduled for a while (a loaded host), the tool's heartbeats are waiting in the queue
+        and must count before a missing heartbeat is declared."""
         self._periodic(now)
         wait = self._step_lap_if_due(now)
         self._receive(wait)
+        self._supervise_heartbeat(time.monotonic())
 
     def _shut_down(self) -> None:
         if self.state in _ACTIVE_STATES:
