@@ -168,12 +168,8 @@ class ChildProcess:
         return self.popen.returncode
 
 
-@pytest.fixture
-def spawn_python() -> Iterator[Callable[..., ChildProcess]]:
-    """Factory: run `python ARGS...` (this interpreter, repo root as cwd), stopped at teardown.
-
-    E.g. spawn_python("-m", "sim_ecu", "--interface", "socketcan", "--channel", "vcan0").
-    """
+def _python_spawner() -> Iterator[Callable[..., ChildProcess]]:
+    """A factory of `python ARGS...` children that stops them all when the generator ends."""
     children: list[ChildProcess] = []
 
     def _spawn(*args: str, env: dict[str, str] | None = None) -> ChildProcess:
@@ -184,6 +180,22 @@ def spawn_python() -> Iterator[Callable[..., ChildProcess]]:
     yield _spawn
     for child in children:
         child.stop()
+
+
+@pytest.fixture
+def spawn_python() -> Iterator[Callable[..., ChildProcess]]:
+    """Factory: run `python ARGS...` (this interpreter, repo root as cwd), stopped at teardown.
+
+    E.g. spawn_python("-m", "sim_ecu", "--interface", "socketcan", "--channel", "vcan0").
+    """
+    yield from _python_spawner()
+
+
+@pytest.fixture(scope="module")
+def spawn_python_for_module() -> Iterator[Callable[..., ChildProcess]]:
+    """Like `spawn_python`, but the children live until the test module ends: a child Python
+    costs ~13 s of imports in the guest, so a module's tests share one (e.g. the ECU)."""
+    yield from _python_spawner()
 
 
 class CandumpCapture:
@@ -307,11 +319,23 @@ class CanUtils:
             capture.stop()
 
 
+def _can_utils(channel: str, directory: Path) -> Iterator[CanUtils]:
+    missing = [tool for tool in ("cansend", "candump", "stdbuf") if shutil.which(tool) is None]
+    _require(f"can-utils missing: {', '.join(missing)}" if missing else None)
+    tools = CanUtils(channel, directory)
+    yield tools
+    tools.close()
+
+
 @pytest.fixture
 def can_utils(vcan_channel: str, tmp_path: Path) -> Iterator[CanUtils]:
     """can-utils on the test channel, captures in the test's tmp dir, stopped afterwards."""
-    missing = [tool for tool in ("cansend", "candump", "stdbuf") if shutil.which(tool) is None]
-    _require(f"can-utils missing: {', '.join(missing)}" if missing else None)
-    tools = CanUtils(vcan_channel, tmp_path)
-    yield tools
-    tools.close()
+    yield from _can_utils(vcan_channel, tmp_path)
+
+
+@pytest.fixture(scope="module")
+def can_utils_for_module(
+    vcan_channel: str, tmp_path_factory: pytest.TempPathFactory
+) -> Iterator[CanUtils]:
+    """Like `can_utils`, for module-scoped fixtures (e.g. one lap that several tests check)."""
+    yield from _can_utils(vcan_channel, tmp_path_factory.mktemp("can-utils"))
