@@ -82,7 +82,8 @@ ARM_REFUSAL_WAIT_S = 0.15
 SEND_TIMEOUT_S = 0.05
 _WATCH_PERIOD_S = 0.02
 #: Frames handled per loop callback: bounds how long a telemetry burst delays the loop's timers.
-DRAIN_BATCH = 128
+#: The loop handles received frames for at most this long per callback, then lets timers run.
+DRAIN_BUDGET_S = 0.02
 _SUPERVISE_PERIOD_S = 0.05
 #: The heartbeat thread stops beating when the event loop has not ticked for this long.
 LOOP_STALE_S = 1.0
@@ -406,10 +407,12 @@ class EcuClient:
                 loop.call_soon_threadsafe(self._drain)
 
     def _drain(self) -> None:
-        """Loop: handle up to DRAIN_BATCH frames, then let timers run before the rest."""
+        """Loop: handle frames for up to DRAIN_BUDGET_S, then let timers run before the rest
+        (a time budget, not a frame count: a frame's cost varies with logging and machine load)."""
         self._drain_scheduled = False  # before popping: a frame queued from now on re-wakes us
         inbox = self._inbox
-        for _ in range(DRAIN_BATCH):
+        deadline = time.perf_counter() + DRAIN_BUDGET_S
+        while time.perf_counter() < deadline:
             try:
                 msg = inbox.popleft()
             except IndexError:

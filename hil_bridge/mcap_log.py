@@ -22,6 +22,7 @@ Import-light: mcap and python-can only (no torch, no sim_ecu, no tuner).
 
 from __future__ import annotations
 
+import collections
 import enum
 import json
 import os
@@ -48,6 +49,7 @@ EVENT_SCHEMA = "hil_tuner.SessionEvent"
 PROFILE = "hil-tuner"
 
 DEFAULT_FLUSH_INTERVAL_S = 0.5
+WRITE_INTERVAL_S = 0.05  # s, how often the writer thread serialises queued records
 DEFAULT_CHUNK_SIZE = 32 * 1024
 
 
@@ -190,7 +192,12 @@ def _dumps(obj: Mapping[str, Any]) -> bytes:
 
 class McapLogWriter:
     """Writes one session log. Thread-safe (a Notifier thread may log frames while the
-    application logs events). Use as a context manager or call :meth:`close`."""
+    application logs events). Use as a context manager or call :meth:`close`.
+
+    Logging only queues the record: serialising and compressing happen on the writer's own
+    thread (every ``WRITE_INTERVAL_S``, and at every flush), so the bus threads and the event
+    loop that log frames never wait for the file — at 300 frames/s in a slow VM that wait was
+    long enough to delay heartbeats."""
 
     def __init__(
         self,
@@ -215,6 +222,8 @@ class McapLogWriter:
         if metadata:
             self._writer.add_metadata("session", dict(metadata))
         self._lock = threading.Lock()
+        self._queue: collections.deque[tuple[str, float, Mapping[str, Any]]] = collections.deque()
+        self._flush_interval = flush_interval_s
         self._dirty = False
         self._closed = False
         self.frames_written = 0
@@ -256,13 +265,18 @@ class McapLogWriter:
             self.flush(fsync=True)
 
     def _add(self, schema: str, timestamp: float, record: Mapping[str, Any]) -> None:
-        data = _dumps(record)
-        with self._lock:
-            if self._closed:
-                raise ValueError(f"MCAP log {self.path} is closed")
+        if self._closed:
+            raise ValueError(f"MCAP log {self.path} is closed")
+        self._queue.append((schema, timestamp, record))  # deque.append is thread-safe
+
+    def _write_queued(self) -> None:
+        """Serialise and add every queued record (call with the lock held)."""
+        queue = self._queue
+        while queue:
+            schema, timestamp, record = queue.popleft()
             self._sequence += 1
             ns = _ns(timestamp)
-            self._writer.add_message(self._channels[schema], ns, data, ns, self._sequence)
+            self._writer.add_message(self._channels[schema], ns, _dumps(record), ns, self._sequence)
             self._dirty = True
 
     def flush(self, fsync: bool = False) -> None:
@@ -270,6 +284,7 @@ class McapLogWriter:
         with self._lock:
             if self._closed:
                 return
+            self._write_queued()
             if self._dirty:
                 self._writer.flush()
                 self._dirty = False
@@ -282,8 +297,15 @@ class McapLogWriter:
             return self._file.tell() if not self._closed else self.path.stat().st_size
 
     def _flush_periodically(self, interval: float) -> None:
-        while not self._stop.wait(interval):
-            self.flush()
+        last_flush = time.monotonic()
+        while not self._stop.wait(min(WRITE_INTERVAL_S, interval)):
+            if time.monotonic() - last_flush >= interval:
+                self.flush()
+                last_flush = time.monotonic()
+            else:
+                with self._lock:
+                    if not self._closed:
+                        self._write_queued()
 
     def close(self) -> None:
         """Write the summary and footer and close the file (idempotent)."""
@@ -293,6 +315,7 @@ class McapLogWriter:
         with self._lock:
             if self._closed:
                 return
+            self._write_queued()
             self._writer.finish()
             self._file.flush()
             os.fsync(self._file.fileno())

@@ -130,10 +130,37 @@ def _clip(value: float, bounds: tuple[float, float]) -> float:
     return max(lo, min(value, hi))
 
 
+#: Receive buffer asked of the kernel for a SocketCAN socket. The default (~212 kB, about 270
+#: frames at 100 Hz × 3 telemetry frames) overflows within a second when the process is not
+#: scheduled; on the car PC raise ``net.core.rmem_max`` to allow it without root.
+SOCKETCAN_RCVBUF = 8 * 1024 * 1024
+
+
+def _enlarge_receive_buffer(bus: can.BusABC) -> None:
+    import socket
+
+    sock = getattr(bus, "socket", None)
+    if sock is None:
+        return
+    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+        if opt is None:
+            continue
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, SOCKETCAN_RCVBUF)
+            return
+        except OSError:
+            continue  # SO_RCVBUFFORCE needs CAP_NET_ADMIN; SO_RCVBUF is capped by rmem_max
+
+
 def open_bus(interface: str, channel: str, **kwargs: object) -> can.BusABC:
-    """A python-can bus, or :class:`SimEcuError` with a message that says why not."""
+    """A python-can bus, or :class:`SimEcuError` with a message that says why not.
+
+    SocketCAN sockets get a large receive buffer (:data:`SOCKETCAN_RCVBUF`)."""
     try:
-        return can.Bus(interface=interface, channel=channel, **kwargs)
+        bus = can.Bus(interface=interface, channel=channel, **kwargs)
+        if interface == "socketcan":
+            _enlarge_receive_buffer(bus)
+        return bus
     except OSError as exc:
         if exc.errno == errno.EAFNOSUPPORT and interface == "socketcan":
             raise SimEcuError(
