@@ -31,6 +31,8 @@ def register(bsub, common) -> None:
     reg.add_argument("--n-init", type=int, default=2, help="random initial HF points per trial")
     reg.add_argument("--n-hf", type=int, default=20, help="HF evaluations per trial")
     reg.add_argument("--seed", type=int, default=0)
+    reg.add_argument("--replot", action="store_true",
+                     help="only redraw the PNGs from an existing --out JSON")
     common(reg, "regret.json", run_regret)
 
     br = bsub.add_parser("bridge", help="telemetry rate with zero loss, latency, abort latency")
@@ -100,6 +102,14 @@ def run_regret(args: argparse.Namespace) -> int:
         raise UserError(f"--methods: choose from {', '.join(METHODS)}")
     if args.fig7 and args.out == str(RESULTS / "regret.json"):
         args.out = str(RESULTS / "regret_d.json")
+    if args.replot:
+        try:
+            result = json.loads(Path(args.out).read_text())
+        except (OSError, ValueError) as exc:
+            raise UserError(f"--replot: cannot read {args.out}: {exc}") from None
+        for png in plot_regret_pngs(result, Path(args.out)):
+            print(f"wrote {png}", file=sys.stderr)
+        return 0
     j_star = nominal_optimum()
     hf = sim_cost("nominal")
     result: dict = {}
@@ -121,8 +131,7 @@ def run_regret(args: argparse.Namespace) -> int:
     meta = {"j_star_nominal": j_star, "proposal_seconds_median": timing, "trials": args.trials, "n_init": args.n_init,
             "n_hf": args.n_hf, "seed": args.seed, "summary": {s: summarise(r) for s, r in result.items()},
             "command": "hil-tune bench regret" + (" --fig7" if args.fig7 else "")}
-    png = Path(args.out).with_suffix(".png")
-    plot_regret(result, png, "Simple regret (HF = nominal simulation)", LABELS)
+    pngs = plot_regret_pngs(result, Path(args.out))
     summary_path = Path(args.out).with_name(Path(args.out).stem + "_summary.json")
     summary_path.write_text(json.dumps(meta, indent=2) + "\n")
     if not args.json:
@@ -130,5 +139,20 @@ def run_regret(args: argparse.Namespace) -> int:
             print(s + ": " + "  ".join(f"{LABELS[m]} med@5 {v['5']['median']:.2e} @10 {v['10']['median']:.2e}"
                                        for m, v in summ.items() if "10" in v))
     write_result(args, result)
-    print(f"wrote {png} and {summary_path}", file=sys.stderr)
+    print(f"wrote {', '.join(map(str, pngs))} and {summary_path}", file=sys.stderr)
     return 0
+
+
+def plot_regret_pngs(result: dict, out: Path) -> list[Path]:
+    """All studies side by side (OUT.png) and one PNG per study (OUT_<study>.png)."""
+    from hil_bridge.plots import plot_regret
+    from tuner.bench.regret import LABELS
+
+    title = "Simple regret, HF = nominal simulation (median, min–max over trials)"
+    pngs = [out.with_suffix(".png")]
+    plot_regret(result, pngs[0], title, LABELS)
+    for study, runs in result.items():
+        png = out.with_name(f"{out.stem}_{study.replace('%', 'pct').replace('+', '')}.png")
+        plot_regret({study: runs}, png, f"LF: {study}", LABELS)
+        pngs.append(png)
+    return pngs
