@@ -62,6 +62,15 @@ def as_targets(Y: np.ndarray | Tensor, name: str, n: int) -> Tensor:
     return t
 
 
+def as_two_fidelities(X_lf, Y_lf, X_hf, Y_hf, model: str) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Validated (X_lf, Y_lf, X_hf, Y_hf) tensors for a model that needs both fidelities."""
+    Xl = as_inputs(X_lf, "X_lf")
+    Xh = as_inputs(X_hf, "X_hf", d=Xl.shape[1] if Xl.shape[0] else None)
+    if Xl.shape[0] == 0 or Xh.shape[0] == 0:
+        raise ValueError(f"{model} needs at least one LF and one HF observation")
+    return Xl, as_targets(Y_lf, "Y_lf", Xl.shape[0]), Xh, as_targets(Y_hf, "Y_hf", Xh.shape[0])
+
+
 def matern_ard(
     d: int,
     *,

@@ -47,8 +47,7 @@ from tuner.models._common import (
     DTYPE,
     LENGTHSCALE_PRIOR,
     NOISE_BOUNDS,
-    as_inputs,
-    as_targets,
+    as_two_fidelities,
     fit_with_restarts,
     noise_interval,
     sample_gamma,
@@ -245,11 +244,7 @@ def fit_ar1(
     maxiter: int = DEFAULT_MAXITER,
 ) -> AR1GP:
     """Fit AR1 jointly on both fidelities; best marginal likelihood over ``restarts`` starts."""
-    Xl = as_inputs(X_lf, "X_lf")
-    Xh = as_inputs(X_hf, "X_hf", d=Xl.shape[1] if Xl.shape[0] else None)
-    if Xl.shape[0] == 0 or Xh.shape[0] == 0:
-        raise ValueError("AR1 needs at least one LF and one HF observation")
-    Yl, Yh = as_targets(Y_lf, "Y_lf", Xl.shape[0]), as_targets(Y_hf, "Y_hf", Xh.shape[0])
+    Xl, Yl, Xh, Yh = as_two_fidelities(X_lf, Y_lf, X_hf, Y_hf, "AR1")
     model = AR1GP(Xl, Yl, Xh, Yh, noise_bounds=noise_bounds)
     fit_with_restarts(
         model, lambda g: _perturb(model, g), restarts=restarts, seed=seed, maxiter=maxiter

@@ -36,8 +36,7 @@ from tuner.models._common import (
     DEFAULT_MAXITER,
     DTYPE,
     NOISE_BOUNDS,
-    as_inputs,
-    as_targets,
+    as_two_fidelities,
     fit_with_restarts,
     matern_ard,
     noise_interval,
@@ -140,11 +139,7 @@ def fit_nargp(
     maxiter: int = DEFAULT_MAXITER,
 ) -> NARGP:
     """Fit LF GP, then the HF GP on [x, μ_L(x)]; ``n_mc`` fixed draws for prediction."""
-    Xl = as_inputs(X_lf, "X_lf")
-    Xh = as_inputs(X_hf, "X_hf", d=Xl.shape[1] if Xl.shape[0] else None)
-    if Xl.shape[0] == 0 or Xh.shape[0] == 0:
-        raise ValueError("NARGP needs at least one LF and one HF observation")
-    Yl, Yh = as_targets(Y_lf, "Y_lf", Xl.shape[0]), as_targets(Y_hf, "Y_hf", Xh.shape[0])
+    Xl, Yl, Xh, Yh = as_two_fidelities(X_lf, Y_lf, X_hf, Y_hf, "NARGP")
     lf = fit_sfgp(Xl, Yl, seed=seed, restarts=restarts, noise_bounds=noise_bounds, maxiter=maxiter)
     f_lo = float(Yl.min())
     f_span = float(Yl.max() - Yl.min()) or 1.0
