@@ -72,7 +72,7 @@ def open_session(s: DemoSettings):
 
 async def _drive(session, client, trial, s: DemoSettings, label: str):
     await write_trial(client, trial, log_dir=s.out / "logs")
-    t, res = await drive_trial(session, client, trial, log_dir=s.out / "logs")
+    t, _ = await drive_trial(session, client, trial, log_dir=s.out / "logs")
     j = f"{t.cost:.4f}" if t.cost is not None else "—"
     say(f"  lap {t.number:2d} {label:22s} {t.status:10s} J = {j}")
     return t

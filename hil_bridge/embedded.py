@@ -45,7 +45,8 @@ def embedded_car(
     faults: FaultInjection = NO_FAULTS,
 ) -> Iterator[EmbeddedCar]:
     """Start a SimEcu on a new virtual channel; yields the car (tests use ``.ecu``)."""
-    channel = f"hil-tuner-{uuid.uuid4().hex[:12]}"
+    # no trailing digits: python-can's log writers read them as a channel number (BLF: ≤ 65535)
+    channel = f"hil-tuner-{uuid.uuid4().hex[:12]}-virtual"
     ecu_bus = can.Bus(interface="virtual", channel=channel)
     tool_bus = can.Bus(interface="virtual", channel=channel)
     try:

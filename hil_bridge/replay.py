@@ -57,7 +57,7 @@ def read_frames(path: str | Path) -> tuple[Iterator[can.Message], object | None]
         raise ReplayError(f"{p}: unknown log format {suffix!r} (use .mcap, .blf, .asc or candump .log)")
     try:
         return iter(can.LogReader(str(p))), None
-    except Exception as exc:  # python-can raises many kinds for a bad file
+    except Exception as exc:  # noqa: BLE001 - python-can raises many kinds for a bad file
         raise ReplayError(f"{p}: cannot read as a python-can {suffix} log ({exc})") from None
 
 
@@ -69,7 +69,7 @@ def _safe(frames: Iterable[can.Message], path: str) -> Iterator[can.Message]:
             frame = next(it)
         except StopIteration:
             return
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 - any reader error means a damaged log
             raise ReplayError(f"{path}: log damaged after the frames read so far ({exc})") from None
         yield frame
 

@@ -123,7 +123,7 @@ class ClosedLoop:
         self.params, self.effects, self.setup = params, effects, setup
         c = self.cfg = setup.control
         self.ref = setup.reference()
-        self.max_steps = int(math.ceil(setup.planned_lap_time() * setup.max_time_factor / c.dt))
+        self.max_steps = math.ceil(setup.planned_lap_time() * setup.max_time_factor / c.dt)
         ny, npsi = measurement_noise(effects, self.max_steps + 1, c.dt)
         self.noise_y = ny.tolist() if self.scalar else ny
         self.noise_psi = npsi.tolist() if self.scalar else npsi
@@ -143,7 +143,7 @@ class ClosedLoop:
     def step(self):
         """Sample k → ``(e_y, e_psi, delta, s, v, x, y)``, then integrate to k+1."""
         xp, c, p, k = self.xp, self.cfg, self.params, self.k
-        s, e_y, e_psi, kappa, v_ref, a_ref = match(
+        s, e_y, e_psi, _, v_ref, a_ref = match(
             xp, self.ref, self.px, self.py, self.psi, self.s + self.vx * c.dt
         )
         e_y = e_y + self.noise_y[k]

@@ -33,7 +33,7 @@ class ReferenceTable:
     lists: dict  # name -> list of n+1 Python floats (fast indexing on the scalar path)
 
     @classmethod
-    def build(cls, track: Track, profile: SpeedProfile) -> "ReferenceTable":
+    def build(cls, track: Track, profile: SpeedProfile) -> ReferenceTable:
         cols = {
             "x": track.x,
             "y": track.y,
@@ -96,4 +96,4 @@ def match(xp, ref: ReferenceTable, px, py, psi, s_guess):
     return s, e_y, e_psi, kr, vr, ar
 
 
-__all__ = ["ReferenceTable", "interpolate", "match", "VEC", "SCALAR"]
+__all__ = ["SCALAR", "VEC", "ReferenceTable", "interpolate", "match"]

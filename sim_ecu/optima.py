@@ -75,7 +75,7 @@ def dense_optimum(
         "ddelta_rms": float(r.ddelta_rms[0]),
         "sobol_best_cost": float(costs[order[0]]),
         "completed_share": float(np.mean(costs < failure_cost)),
-        "n_sobol": int(len(theta)),
+        "n_sobol": len(theta),
         "seconds": round(time.perf_counter() - t0, 1),
         "sobol_seconds": round(t_sobol, 1),
     }

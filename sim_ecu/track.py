@@ -77,7 +77,7 @@ def _heading(s: np.ndarray, s_knots: np.ndarray, k_knots: np.ndarray) -> np.ndar
 def build_track(spec: TrackSpec = TrackSpec()) -> Track:
     s_knots, k_knots = _curvature_knots(spec)
     length = float(s_knots[-1])
-    n = int(round(length / spec.ds))
+    n = round(length / spec.ds)
     ds = length / n
     # fine grid (ds/8) for Simpson integration of the position
     fine = 8

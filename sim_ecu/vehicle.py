@@ -70,7 +70,7 @@ class VehicleParams:
         caf, car = self.cornering_stiffness
         return self.m / self.wheelbase * (self.lr / caf - self.lf / car)
 
-    def replace(self, **changes: float) -> "VehicleParams":
+    def replace(self, **changes: float) -> VehicleParams:
         return replace(self, **changes)
 
     def as_dict(self) -> dict[str, float]:

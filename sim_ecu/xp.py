@@ -21,7 +21,7 @@ def _where(cond, a, b):
 
 
 def _clip(a, lo, hi):
-    return lo if a < lo else (hi if a > hi else a)
+    return lo if a < lo else (min(a, hi))
 
 
 def _vec_floor_int(a):

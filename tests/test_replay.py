@@ -6,7 +6,6 @@ import asyncio
 import json
 import subprocess
 import sys
-from pathlib import Path
 
 import can
 import numpy as np
@@ -113,7 +112,7 @@ def test_cli_json_and_session_import(live_laps, tmp_path, capsys):
     with Session.open(db) as s:
         (t,) = s.trials()
         assert (t.kind, t.status, t.cost) == ("imported", "completed", pytest.approx(live.cost))
-        X_lf, Y_lf, X_hf, Y_hf = s.training_data()
+        *_, Y_hf = s.training_data()
         assert Y_hf.tolist() == pytest.approx([live.cost])
     # importing the same log again does not count the lap twice
     assert main(["replay", str(path), "--session", str(db)]) == 0
@@ -138,7 +137,7 @@ async def go():
         await c.run_lap()
 asyncio.run(go())
 """
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=120)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, timeout=120, check=False)
     assert proc.returncode == -9, proc.stderr.decode()[-2000:]
     laps, note = replay_file(path)
     assert note is not None  # told that the file was cut short

@@ -13,7 +13,7 @@ P = VehicleParams()
 
 def hand_dynamics(x, delta, Fx, p):
     """Eqs. (2)–(4) written out term by term, independently of the package code."""
-    px, py, psi, vx, vy, w = x
+    _, _, psi, vx, vy, w = x
     af = delta - math.atan((vy + w * p.lf) / vx)
     ar = -math.atan((vy - w * p.lr) / vx)
     Ff = p.Df * math.sin(p.Cf * math.atan(p.Bf * af))

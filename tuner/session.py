@@ -56,7 +56,7 @@ from tuner.session_records import (
     now_iso,
     opt_float,
 )
-from tuner.store import KINDS, SessionError
+from tuner.store import SessionError
 
 __all__ = [
     "MANUAL_THETA",

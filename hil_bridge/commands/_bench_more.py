@@ -92,7 +92,6 @@ def nominal_optimum() -> float:
 def run_regret(args: argparse.Namespace) -> int:
     from hil_bridge.commands.bench import write_result
     from hil_bridge.objectives import sim_cost
-    from hil_bridge.plots import plot_regret
     from tuner.bench.regret import LABELS, METHODS, regret_study, summarise
 
     studies = args.studies.split(",") if args.studies else list(FIG7 if args.fig7 else FIG6)

@@ -8,13 +8,14 @@ The steps themselves — write θ, drive a lap, tell the outcome, resolve an abo
 Threads: Textual's event loop runs the UI and every session call (SQLite connections stay in
 the thread that opened them). The ECU client runs on a loop of its own
 (:class:`~hil_bridge.console.background.BackgroundClient`), so a slow render never delays the
-heartbeat; the model fit and stage 1 run in thread workers. Abort is sent from the key handler
+heartbeat; the model fit runs in a worker process, stage 1 (before the bus is opened) in a
+thread worker. Abort is sent from the key handler
 itself (``abort_now``), never queued behind a worker.
 """
 
 from __future__ import annotations
 
-import asyncio
+import gc
 import math
 from collections.abc import Callable
 from contextlib import ExitStack, suppress
@@ -54,6 +55,19 @@ from tuner.session import Session, SessionConfig, SessionError, Trial
 DEFAULT_SCENARIO = "test-vehicle"
 LIVE_REFRESH_S = 0.25  # live lap view; plotext renders in Python, so not faster
 STATUS_REFRESH_S = 0.5
+WORKER_START_TIMEOUT_S = 60.0
+
+
+def freeze_heap() -> None:
+    """Move every object alive now out of the cyclic GC's reach (``gc.freeze``).
+
+    A full collection of the console's heap (Textual, Rich, cantools) took 0.11–0.14 s on the
+    test machines and holds the GIL throughout, so the client thread misses a heartbeat and the
+    car drops to its safe set. Freezing after start-up and after each lap keeps full collections
+    to the objects made since. Cost: cyclic garbage made before a freeze is never reclaimed
+    (objects whose reference count drops to zero still are), a small leak per lap.
+    """
+    gc.freeze()
 
 
 def lap_picture(samples: list[Sample], weights: tuple[float, float, float]) -> LapPicture | None:
@@ -117,7 +131,10 @@ class ConsoleApp(App):
         self._resources = ExitStack()  # the embedded car or the real bus
         self._client_to_close: BackgroundClient | None = None
         self.bus: Any = None  # the tool's python-can bus, once connected
+        self.connect_text = "waiting for the session"
         self._proposer = PrecomputedProposer()
+        # now, before Textual replaces stdio (multiprocessing passes stderr's fd to its helper)
+        self._proposer.warm_up()
         self.trial: Trial | None = None  # the open trial (pending or running)
         self.unresolved: int | None = None  # aborted lap waiting for f / d
         self.confirmed: Any = None  # WriteResult of the open trial, once acknowledged
@@ -206,6 +223,13 @@ class ConsoleApp(App):
         except EnvelopeSpecError as exc:
             self.report_error(f"the session's envelope is unusable: {exc}")
             return
+        self.connect_text = "starting the model worker…"
+        self.show_status()
+        try:
+            await self._proposer.ready(WORKER_START_TIMEOUT_S)
+        except Exception as exc:  # noqa: BLE001 - the fit would fail later with its own message
+            self.report_error(f"model worker did not start ({exc!r}); proposals may stall")
+        self.connect_text = "connecting…"
         try:
             if self.interface is None:
                 from hil_bridge.embedded import open_embedded_bus
@@ -222,13 +246,15 @@ class ConsoleApp(App):
             self._client_to_close = client
             await client.start()
         except UserError as exc:
+            self.connect_text = f"failed ({exc})"
             self.report_error(f"cannot connect to the ECU: {exc}")
             return
         self.client = client
+        freeze_heap()
         self.refresh_bindings()
         self.show_status()
 
-    async def _shutdown(self) -> None:
+    async def _disconnect(self) -> None:
         """Close the client (it aborts a running lap), the lap log, the bus, the session."""
         from hil_bridge.workflow import detach_lap_log
 
@@ -239,12 +265,13 @@ class ConsoleApp(App):
             finally:
                 detach_lap_log(client)
         self._resources.close()
+        self._proposer.close()
         if self.session is not None:
             self.session.close()
             self.session = None
 
     async def on_unmount(self) -> None:
-        await self._shutdown()
+        await self._disconnect()
 
     # ------------------------------------------------------------------ which keys are live
 
@@ -294,8 +321,8 @@ class ConsoleApp(App):
                 self.ack_text = f"fitting {cfg.model_kind} on {len(data[1])} LF + {len(data[3])} " \
                                 "real laps…"
                 self.show_ecu()
-                await asyncio.to_thread(self._proposer.prepare, *data, kind=cfg.model_kind,
-                                        acquisition=cfg.acquisition, seed=cfg.seed + number)
+                await self._proposer.prepare(*data, kind=cfg.model_kind,
+                                             acquisition=cfg.acquisition, seed=cfg.seed + number)
             self._new_trial(session.propose())
         except (SessionError, ValueError, RuntimeError, ArithmeticError) as exc:
             self.report_error(f"no proposal: {exc}")
@@ -397,6 +424,7 @@ class ConsoleApp(App):
         self._samples_drawn = -1  # redraw once with the final samples
         self._set_busy(None)
         self.refresh_session_view()
+        freeze_heap()
 
     @staticmethod
     def _lap_outcome_text(trial: Trial, result: Any) -> Text:
@@ -469,7 +497,7 @@ class ConsoleApp(App):
             for w in lap_workers:
                 with suppress(WorkerCancelled, WorkerFailed):
                     await w.wait()
-        await self._shutdown()
+        await self._disconnect()
         self.exit(return_code=0)
 
     # ------------------------------------------------------------------ stage 1
@@ -610,7 +638,7 @@ class ConsoleApp(App):
             where = f"{self.interface}:{self.channel}"
         parts: list[Any] = [(where, "bold")]
         if self.client is None:
-            parts.append(("  not connected", "bold red"))
+            parts.append((f"  not connected: {self.connect_text}", "bold red"))
         else:
             parts.append("  ")
             parts.append(health_text(self.client.health))
