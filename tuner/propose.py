@@ -14,7 +14,6 @@ reported mean/std are then the LF GP's prediction there.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 
 import numpy as np
 import torch
@@ -27,20 +26,9 @@ from tuner.acquisition import (
 from tuner.models import MODEL_KINDS, fit_model
 from tuner.models._common import as_inputs, as_targets
 from tuner.models.sfgp import fit_sfgp
+from tuner.proposal import Proposal
 
-
-@dataclass
-class Proposal:
-    """One proposed θ with what the model believed about it when proposing."""
-
-    theta: np.ndarray  # [d] in [0,1]
-    mean: float  # predicted HF cost (original units)
-    std: float  # predicted HF std
-    acq_value: float | None  # acquisition value (log-EI for "logei"); None for the LF-only one
-    rho: float | None  # AR1's learned ρ (None for other kinds)
-    kind: str
-    fit_seconds: float
-    acq_seconds: float
+__all__ = ["Proposal", "propose_next"]
 
 
 def propose_next(

@@ -40,11 +40,12 @@ import sqlite3
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, fields
 from pathlib import Path
-from typing import Any, Protocol, Self
+from typing import Any, Self
 
 import numpy as np
 
 from tuner import store
+from tuner.proposal import Proposal
 from tuner.session_records import (
     MANUAL_THETA,
     THETA_DIM,
@@ -72,19 +73,6 @@ __all__ = [
 OUTCOMES = ("completed", "failed", "abandoned", "invalid")
 OPEN_STATUSES = ("pending", "running")
 _TERM_NAMES = ("e_y_rms", "e_psi_rms", "ddelta_rms")
-
-
-class Proposal(Protocol):
-    """What a proposer returns (:class:`tuner.propose.Proposal`)."""
-
-    theta: Any
-    mean: float
-    std: float
-    acq_value: float | None
-    rho: float | None
-    kind: str
-    fit_seconds: float
-    acq_seconds: float
 
 
 Proposer = Callable[..., Proposal]

@@ -20,7 +20,6 @@ import os
 import threading
 from collections.abc import Callable, Coroutine
 from concurrent.futures import Future, ProcessPoolExecutor
-from dataclasses import dataclass
 from functools import partial
 from multiprocessing import get_context
 from typing import Any, TypeVar
@@ -28,6 +27,7 @@ from typing import Any, TypeVar
 import numpy as np
 
 from dbc import AbortReason
+from tuner.proposal import Proposal
 
 T = TypeVar("T")
 
@@ -200,31 +200,13 @@ def _warm_up_fits() -> None:
     _propose_next(X[:6], Y[:6], X[6:], Y[6:], kind="ar1", acquisition="logei", seed=0)
 
 
-@dataclass(frozen=True)
-class ProposalResult:
-    """A proposal as the worker hands it back: plain fields, so that unpickling it in the
-    console does not import ``tuner.propose`` and torch (a second-long, GIL-holding import that
-    stalled the heartbeat)."""
-
-    theta: np.ndarray
-    mean: float
-    std: float
-    acq_value: float | None
-    rho: float | None
-    kind: str
-    fit_seconds: float
-    acq_seconds: float
-
-
-def _propose_next(X_lf: Any, Y_lf: Any, X_hf: Any, Y_hf: Any, **kwargs: Any) -> ProposalResult:
+def _propose_next(X_lf: Any, Y_lf: Any, X_hf: Any, Y_hf: Any, **kwargs: Any) -> Proposal:
     """The tuner's proposer, torch on one thread (the worker shares the machine with the car)."""
     import torch
 
     from tuner.propose import propose_next
 
     torch.set_num_threads(1)
-    p = propose_next(X_lf, Y_lf, X_hf, Y_hf, **kwargs)
-    return ProposalResult(np.asarray(p.theta, dtype=float), float(p.mean), float(p.std),
-                          None if p.acq_value is None else float(p.acq_value),
-                          None if p.rho is None else float(p.rho), str(p.kind),
-                          float(p.fit_seconds), float(p.acq_seconds))
+    # a tuner.proposal.Proposal: plain fields, so that unpickling it in the console does not
+    # import tuner.propose and torch (a second-long, GIL-holding import that stalled the heartbeat)
+    return propose_next(X_lf, Y_lf, X_hf, Y_hf, **kwargs)

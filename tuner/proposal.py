@@ -1,0 +1,31 @@
+"""The record of one proposal — torch-free, so that the session engine and the console can hold
+(and unpickle, from a worker process) proposals without importing torch."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class Proposal:
+    """One proposed θ with what the model believed about it when proposing."""
+
+    theta: np.ndarray  # [d] in [0,1]
+    mean: float  # predicted HF cost (original units)
+    std: float  # predicted HF std
+    acq_value: float | None  # acquisition value (log-EI for "logei"); None for the LF-only one
+    rho: float | None  # AR1's learned ρ (None for other kinds)
+    kind: str
+    fit_seconds: float
+    acq_seconds: float
+
+    def __post_init__(self) -> None:
+        # plain Python / numpy values only: no tensor may ride along into a pickle
+        self.theta = np.asarray(self.theta, dtype=float)
+        self.mean, self.std = float(self.mean), float(self.std)
+        self.acq_value = None if self.acq_value is None else float(self.acq_value)
+        self.rho = None if self.rho is None else float(self.rho)
+        self.kind = str(self.kind)
+        self.fit_seconds, self.acq_seconds = float(self.fit_seconds), float(self.acq_seconds)
