@@ -213,6 +213,9 @@ class SimEcu:
         self.time_scale = float(time_scale)
         self.heartbeat_timeout = float(heartbeat_timeout)
         self.faults = faults
+        # Build the track, speed plan and noise now (cached for every lap): done lazily at the
+        # first START it took over a second in the VM, and the lap's first sample came too late.
+        SingleLap(SAFE_THETA_NORMALISED, self.scenario.params, self.scenario.effects, LapSetup())
         self.codec = Codec()
         self.stats = EcuStats()
         self._setup = LapSetup()

@@ -18,6 +18,7 @@ floats, :data:`~sim_ecu.xp.SCALAR`, ~10× faster at n = 1 and what the ECU steps
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -79,6 +80,7 @@ def _reference(spec: TrackSpec, grip: float) -> ReferenceTable:
     return _REF_CACHE[key]
 
 
+@lru_cache(maxsize=16)
 def measurement_noise(effects: PlantEffects, n_steps: int, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """Seeded first-order (AR(1)) noise on e_y and e_ψ with the configured std and correlation time.
 
@@ -87,6 +89,7 @@ def measurement_noise(effects: PlantEffects, n_steps: int, dt: float) -> tuple[n
     """
     if effects.pos_noise == 0.0 and effects.heading_noise == 0.0:
         z = np.zeros(n_steps)
+        z.flags.writeable = False
         return z, z
     rng = np.random.default_rng(effects.noise_seed)
     a = math.exp(-dt / effects.noise_tau)
@@ -95,7 +98,9 @@ def measurement_noise(effects: PlantEffects, n_steps: int, dt: float) -> tuple[n
     out[:, 0] = rng.standard_normal(2)
     for k in range(1, n_steps):
         out[:, k] = a * out[:, k - 1] + w[:, k]
-    return out[0] * effects.pos_noise, out[1] * effects.heading_noise
+    ny, npsi = out[0] * effects.pos_noise, out[1] * effects.heading_noise
+    ny.flags.writeable = npsi.flags.writeable = False  # cached and shared: read-only
+    return ny, npsi
 
 
 class ClosedLoop:
