@@ -69,12 +69,8 @@ def interpolate(xp, ref: ReferenceTable, s, keys=("x", "y", "psi", "kappa", "v",
     """Reference columns ``keys`` at unwrapped arc length ``s`` (any number of laps)."""
     i, f = _locate(xp, ref, s)
     tab = ref.table(xp)
-    out = []
-    for key in keys:
-        col = tab[key]
-        a0 = col[i]
-        out.append(a0 + f * (col[i + 1] - a0))
-    return out
+    j = i + 1
+    return [tab[key][i] + f * (tab[key][j] - tab[key][i]) for key in keys]
 
 
 def match(xp, ref: ReferenceTable, px, py, psi, s_guess):

@@ -83,9 +83,10 @@ def state_derivative(xp, psi, vx, vy, w, delta, sin_d, cos_d, Fx, p: VehiclePara
     The kernel the lap integrator calls (δ is held over a controller period, so its sine and
     cosine are computed once per step, not per RK4 stage). v_x in the slip angles is kept ≥ 1 m/s.
     """
-    vxs = xp.maximum(vx, 1.0)
-    alpha_f = delta - xp.arctan((vy + w * p.lf) / vxs)
-    alpha_r = -xp.arctan((vy - w * p.lr) / vxs)
+    inv_vx = 1.0 / xp.maximum(vx, 1.0)
+    lf, lr, m = p.lf, p.lr, p.m
+    alpha_f = delta - xp.arctan((vy + w * lf) * inv_vx)
+    alpha_r = -xp.arctan((vy - w * lr) * inv_vx)
     Ff = p.Df * xp.sin(p.Cf * xp.arctan(p.Bf * alpha_f))  # eq. (3), inlined: hot path
     Fr = p.Dr * xp.sin(p.Cr * xp.arctan(p.Br * alpha_r))
     fy_front = Fx * sin_d + Ff * cos_d
@@ -94,9 +95,9 @@ def state_derivative(xp, psi, vx, vy, w, delta, sin_d, cos_d, Fx, p: VehiclePara
         vx * c - vy * s,
         vx * s + vy * c,
         w,
-        (Fx * cos_d - Ff * sin_d) / p.m + vy * w,
-        (fy_front + Fr) / p.m - vx * w,
-        (fy_front * p.lf - Fr * p.lr) / p.Iz,
+        (Fx * cos_d - Ff * sin_d) / m + vy * w,
+        (fy_front + Fr) / m - vx * w,
+        (fy_front * lf - Fr * lr) / p.Iz,
     )
 
 
