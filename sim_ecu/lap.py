@@ -18,8 +18,8 @@ floats, :data:`~sim_ecu.xp.SCALAR`, ~10× faster at n = 1 and what the ECU steps
 from __future__ import annotations
 
 import math
-from functools import lru_cache
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import NamedTuple
 
 import numpy as np
@@ -38,7 +38,7 @@ from sim_ecu.matcher import ReferenceTable, interpolate, match
 from sim_ecu.planner import plan_speed
 from sim_ecu.scenarios import NOMINAL, PlantEffects
 from sim_ecu.track import TrackSpec, default_track
-from sim_ecu.vehicle import VehicleParams, longitudinal_force, state_derivative
+from sim_ecu.vehicle import VehicleParams, derivative_kernel, longitudinal_force
 from sim_ecu.xp import SCALAR, VEC
 from tuner.objective import DEFAULT_WEIGHTS, cost_terms
 
@@ -133,6 +133,7 @@ class ClosedLoop:
         self.noise_y = ny.tolist() if self.scalar else ny
         self.noise_psi = npsi.tolist() if self.scalar else npsi
         self.gains = gains_from_theta(theta, c.dt, self.scalar)
+        self._f = derivative_kernel(xp, params)
         self.k = 0
         # flying start on the path at the planned speed
         tab = self.ref.table(xp)
@@ -165,7 +166,7 @@ class ClosedLoop:
         return sample
 
     def _advance(self, delta_cmd, Fx) -> None:
-        xp, p, dt, eff = self.xp, self.params, self.cfg.dt, self.effects
+        xp, dt, eff = self.xp, self.cfg.dt, self.effects
         if eff.actuator_lag > 0.0 or eff.actuator_rate is not None:
             target = self.delta_act + (delta_cmd - self.delta_act) * (dt / (eff.actuator_lag + dt))
             if eff.actuator_rate is not None:
@@ -177,14 +178,12 @@ class ClosedLoop:
         self.delta_act = delta
         sd, cd = xp.sin(delta), xp.cos(delta)
         px, py, psi, vx, vy, w = self.px, self.py, self.psi, self.vx, self.vy, self.w
-        h = 0.5 * dt
-        k1 = state_derivative(xp, psi, vx, vy, w, delta, sd, cd, Fx, p)
-        k2 = state_derivative(xp, psi + h * k1[2], vx + h * k1[3], vy + h * k1[4], w + h * k1[5],
-                              delta, sd, cd, Fx, p)
-        k3 = state_derivative(xp, psi + h * k2[2], vx + h * k2[3], vy + h * k2[4], w + h * k2[5],
-                              delta, sd, cd, Fx, p)
-        k4 = state_derivative(xp, psi + dt * k3[2], vx + dt * k3[3], vy + dt * k3[4],
-                              w + dt * k3[5], delta, sd, cd, Fx, p)
+        h, f_ = 0.5 * dt, self._f
+        k1 = f_(psi, vx, vy, w, delta, sd, cd, Fx)
+        k2 = f_(psi + h * k1[2], vx + h * k1[3], vy + h * k1[4], w + h * k1[5], delta, sd, cd, Fx)
+        k3 = f_(psi + h * k2[2], vx + h * k2[3], vy + h * k2[4], w + h * k2[5], delta, sd, cd, Fx)
+        k4 = f_(psi + dt * k3[2], vx + dt * k3[3], vy + dt * k3[4], w + dt * k3[5], delta, sd, cd,
+                Fx)
         f = dt / 6.0
         self.px = px + f * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
         self.py = py + f * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])

@@ -77,28 +77,37 @@ class VehicleParams:
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
 
-def state_derivative(xp, psi, vx, vy, w, delta, sin_d, cos_d, Fx, p: VehicleParams):
-    """Right-hand side of eq. (2) on unpacked state components; δ enters as (sin δ, cos δ).
+def derivative_kernel(xp, p: VehicleParams):
+    """The right-hand side of eq. (2) for one plant, as a function of the unpacked state:
+    ``f(psi, vx, vy, w, delta, sin_d, cos_d, Fx) -> (ṗx, ṗy, ψ̇, v̇x, v̇y, ω̇)``.
 
-    The kernel the lap integrator calls (δ is held over a controller period, so its sine and
-    cosine are computed once per step, not per RK4 stage). v_x in the slip angles is kept ≥ 1 m/s.
+    The lap integrator calls it four times per controller period, so the plant's constants and
+    the namespace's functions are bound once here rather than looked up in every call (a third of
+    the single-car step time). δ enters with its sine and cosine, computed once per period (δ is
+    held over it). v_x in the slip angles is kept ≥ 1 m/s.
     """
-    inv_vx = 1.0 / xp.maximum(vx, 1.0)
-    lf, lr, m = p.lf, p.lr, p.m
-    alpha_f = delta - xp.arctan((vy + w * lf) * inv_vx)
-    alpha_r = -xp.arctan((vy - w * lr) * inv_vx)
-    Ff = p.Df * xp.sin(p.Cf * xp.arctan(p.Bf * alpha_f))  # eq. (3), inlined: hot path
-    Fr = p.Dr * xp.sin(p.Cr * xp.arctan(p.Br * alpha_r))
-    fy_front = Fx * sin_d + Ff * cos_d
-    c, s = xp.cos(psi), xp.sin(psi)
-    return (
-        vx * c - vy * s,
-        vx * s + vy * c,
-        w,
-        (Fx * cos_d - Ff * sin_d) / m + vy * w,
-        (fy_front + Fr) / m - vx * w,
-        (fy_front * lf - Fr * lr) / p.Iz,
-    )
+    atan, sin, cos, maximum = xp.arctan, xp.sin, xp.cos, xp.maximum
+    lf, lr, Iz, inv_m = p.lf, p.lr, p.Iz, 1.0 / p.m
+    Bf, Cf, Df, Br, Cr, Dr = p.Bf, p.Cf, p.Df, p.Br, p.Cr, p.Dr
+
+    def f(psi, vx, vy, w, delta, sin_d, cos_d, Fx):
+        inv_vx = 1.0 / maximum(vx, 1.0)
+        alpha_f = delta - atan((vy + w * lf) * inv_vx)
+        alpha_r = -atan((vy - w * lr) * inv_vx)
+        Ff = Df * sin(Cf * atan(Bf * alpha_f))  # eq. (3)
+        Fr = Dr * sin(Cr * atan(Br * alpha_r))
+        fy_front = Fx * sin_d + Ff * cos_d
+        c, s = cos(psi), sin(psi)
+        return (
+            vx * c - vy * s,
+            vx * s + vy * c,
+            w,
+            (Fx * cos_d - Ff * sin_d) * inv_m + vy * w,
+            (fy_front + Fr) * inv_m - vx * w,
+            (fy_front * lf - Fr * lr) / Iz,
+        )
+
+    return f
 
 
 def dynamics(x, delta, Fx, p: VehicleParams) -> np.ndarray:
@@ -110,8 +119,8 @@ def dynamics(x, delta, Fx, p: VehicleParams) -> np.ndarray:
     x = np.asarray(x, dtype=float)
     delta = np.asarray(delta, dtype=float)
     Fx = np.asarray(Fx, dtype=float)
-    out = state_derivative(
-        VEC, x[..., 2], x[..., 3], x[..., 4], x[..., 5], delta, np.sin(delta), np.cos(delta), Fx, p
+    out = derivative_kernel(VEC, p)(
+        x[..., 2], x[..., 3], x[..., 4], x[..., 5], delta, np.sin(delta), np.cos(delta), Fx
     )
     return np.stack(np.broadcast_arrays(*out), axis=-1)
 
