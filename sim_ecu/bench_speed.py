@@ -18,6 +18,16 @@ from sim_ecu.lap import simulate_laps
 MANUAL = np.array([0.49, 0.42, 0.82, 0.73, 0.32, 0.28])
 
 
+def reference_loop_s(n: int = 3_000_000) -> float:
+    """Seconds for a fixed pure-Python loop: the machine's speed at the time of the run (these
+    shared machines were seen to differ by 2.5× within an hour), to read the numbers against."""
+    t0 = time.perf_counter()
+    acc = 0
+    for i in range(n):
+        acc += i * i
+    return time.perf_counter() - t0
+
+
 def sim_speed(batch: int = 1024, repeats: int = 5, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     thetas = np.clip(MANUAL + 0.03 * rng.standard_normal((batch, 6)), 0.0, 1.0)
@@ -35,6 +45,7 @@ def sim_speed(batch: int = 1024, repeats: int = 5, seed: int = 0) -> dict:
         batch_s.append(time.perf_counter() - t0)
         completed = float(np.mean(rb.completed))
     single_med = statistics.median(single)
+    ref = statistics.median(reference_loop_s() for _ in range(3))
     batch_med = statistics.median(batch_s)
     return {
         "single_lap_ms_median": single_med * 1e3,
@@ -46,6 +57,7 @@ def sim_speed(batch: int = 1024, repeats: int = 5, seed: int = 0) -> dict:
         "batch_completed_share": completed,
         "batch_real_time_factor_per_core": lap_time * batch / batch_med,
         "repeats": repeats,
+        "reference_python_loop_s": ref,
         "machine": f"{platform.machine()} {platform.python_implementation()} {platform.python_version()}",
         "targets": {"single_real_time_factor_min": 1000, "batch_ms_per_lap_max": 2.0},
     }
