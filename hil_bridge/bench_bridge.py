@@ -32,6 +32,7 @@ RATES_HZ = (1_000, 2_000, 5_000, 10_000, 20_000, 40_000)
 STEP_S = 0.5
 LATENCY_RATE_HZ = 1_000
 LATENCY_S = 1.0
+LATENCY_ROUNDS = 5  # p99 of one second is one hiccup's worth: quote the median of rounds
 ABORT_REPEATS = 5
 THETA = (0.5, 0.1, 0.5, 0.5, 0.3, 0.05)  # completes a test-vehicle lap
 
@@ -176,12 +177,14 @@ async def _bench() -> dict[str, Any]:
         if not step["sustained"]:
             break
         best = rate
-    latency = await _stream(LATENCY_RATE_HZ, LATENCY_S, slack=0.0)  # one frame at a time
+    rounds = [await _stream(LATENCY_RATE_HZ, LATENCY_S, slack=0.0)  # one frame at a time
+              for _ in range(LATENCY_ROUNDS)]
     aborts = await _abort_latencies(ABORT_REPEATS)
     return {
         "max_rate_hz_zero_loss": best,
-        "latency_p50_ms": round(latency["latency_p50_ms"], 3),
-        "latency_p99_ms": round(latency["latency_p99_ms"], 3),
+        "latency_p50_ms": round(float(np.median([r["latency_p50_ms"] for r in rounds])), 3),
+        "latency_p99_ms": round(float(np.median([r["latency_p99_ms"] for r in rounds])), 3),
+        "latency_p99_ms_per_round": [round(r["latency_p99_ms"], 3) for r in rounds],
         "latency_rate_hz": LATENCY_RATE_HZ,
         "abort_latency_ms": round(float(np.median(aborts)), 3),
         "abort_latency_max_ms": round(max(aborts), 3),
