@@ -139,7 +139,7 @@ async def test_completed_lap_scores_like_the_simulation_and_is_logged(tmp_path, 
     ids=["wrong-ack-crc", "lost-ack"],
 )
 async def test_a_bad_or_missing_ack_is_retried_with_a_new_set_id(faults):
-    async with connected(faults, sniff=True, ack_timeout=0.1) as (client, car, sniffer):
+    async with connected(faults, sniff=True, ack_timeout=0.5) as (client, car, sniffer):
         written = await client.write_params(GOOD)
         await asyncio.sleep(0.05)
     codec = Codec()
