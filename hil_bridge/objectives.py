@@ -18,16 +18,16 @@ def sim_objective(scenario: str, failure_cost: float = SIM_FAILURE_COST,
                   weights: tuple[float, float, float] | None = None
                   ) -> Callable[[np.ndarray], dict[str, np.ndarray]]:
     """θ [n, 6] → {"cost", "completed", "e_y_rms", "e_psi_rms", "ddelta_rms", "lap_time", …}."""
-    from sim_ecu.lap import simulate_laps
+    from sim_ecu.lap import simulate_scenario
     from sim_ecu.scenarios import get_scenario
     from tuner.objective import DEFAULT_WEIGHTS
 
-    sc = get_scenario(scenario)
+    get_scenario(scenario)  # an unknown name fails now, not at the first evaluation
     w = weights or DEFAULT_WEIGHTS
 
     def objective(theta: np.ndarray) -> dict[str, np.ndarray]:
-        res = simulate_laps(np.atleast_2d(theta), sc.params, effects=sc.effects,
-                            failure_cost=failure_cost, weights=w)
+        res = simulate_scenario(np.atleast_2d(theta), scenario, failure_cost=failure_cost,
+                                weights=w)
         return res.as_dict()
 
     return objective

@@ -226,11 +226,6 @@ class LapRecorder:
         return self._failure
 
     @property
-    def last_k(self) -> int:
-        """Highest sample index received (−1 before any)."""
-        return self._top
-
-    @property
     def frames(self) -> int:
         return self._frames
 

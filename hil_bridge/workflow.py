@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from hil_bridge.recorder import DT
 from tuner.objective import cost_terms
 
 LAP_TO_OUTCOME = {"completed": "completed", "failed": "failed", "invalid": "invalid",
@@ -68,7 +69,7 @@ def rescore(result, weights) -> tuple[float, Any] | None:
     """J and its terms of a completed lap with the given weights (the bridge scored with defaults)."""
     if result.status != "completed" or len(result.e_y) < 3:
         return None
-    t = cost_terms(result.e_y, result.e_psi, result.delta, 0.01, weights)
+    t = cost_terms(result.e_y, result.e_psi, result.delta, DT, weights)
     return t.cost, t
 
 

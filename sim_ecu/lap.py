@@ -36,7 +36,7 @@ from sim_ecu.controller import (
 )
 from sim_ecu.matcher import ReferenceTable, interpolate, match
 from sim_ecu.planner import plan_speed
-from sim_ecu.scenarios import NOMINAL, PlantEffects
+from sim_ecu.scenarios import NOMINAL, PlantEffects, get_scenario
 from sim_ecu.track import TrackSpec, default_track
 from sim_ecu.vehicle import VehicleParams, derivative_kernel, longitudinal_force
 from sim_ecu.xp import SCALAR, VEC
@@ -266,6 +266,12 @@ def simulate_laps(
     )
     return out
 
+
+
+def simulate_scenario(theta, scenario: str, **kwargs) -> LapResults:
+    """:func:`simulate_laps` on a named scenario's plant (its parameters and its effects)."""
+    sc = get_scenario(scenario)
+    return simulate_laps(theta, sc.params, effects=sc.effects, **kwargs)
 
 def _run(theta, params, effects, setup, failure_cost, weights, want_traces) -> LapResults:
     rec_keys = TRACE_KEYS[1:] if want_traces else ("e_y", "e_psi", "delta")

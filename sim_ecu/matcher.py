@@ -17,7 +17,7 @@ import numpy as np
 
 from sim_ecu.planner import SpeedProfile
 from sim_ecu.track import Track
-from sim_ecu.xp import SCALAR, VEC, wrap_angle
+from sim_ecu.xp import SCALAR, wrap_angle
 
 NEWTON_STEPS = 1
 
@@ -92,4 +92,4 @@ def match(xp, ref: ReferenceTable, px, py, psi, s_guess):
     return s, e_y, e_psi, kr, vr, ar
 
 
-__all__ = ["SCALAR", "VEC", "ReferenceTable", "interpolate", "match"]
+__all__ = ["ReferenceTable", "interpolate", "match"]

@@ -15,18 +15,17 @@ import numpy as np
 from scipy.optimize import minimize
 from scipy.stats import qmc
 
-from sim_ecu.lap import simulate_laps
+from sim_ecu.lap import simulate_scenario
 from sim_ecu.scenarios import get_scenario
 
 COMMAND = "hil-tune bench optima"
 
 
 def _objective(name: str, failure_cost: float) -> Callable[[np.ndarray], np.ndarray]:
-    sc = get_scenario(name)
+    get_scenario(name)  # an unknown name fails here, not in the middle of the search
 
     def f(theta: np.ndarray) -> np.ndarray:
-        return simulate_laps(np.clip(theta, 0.0, 1.0), sc.params, effects=sc.effects,
-                             failure_cost=failure_cost).cost
+        return simulate_scenario(np.clip(theta, 0.0, 1.0), name, failure_cost=failure_cost).cost
 
     return f
 
@@ -65,8 +64,7 @@ def dense_optimum(
             best_x, best_f = np.clip(res.x, 0.0, 1.0), float(res.fun)
         if progress:
             progress(f"{name}: refined from J={float(f(x0[None, :])[0]):.5f} to {res.fun:.5f}")
-    sc = get_scenario(name)
-    r = simulate_laps(best_x[None, :], sc.params, effects=sc.effects, failure_cost=failure_cost)
+    r = simulate_scenario(best_x[None, :], name, failure_cost=failure_cost)
     return {
         "theta": [round(float(v), 6) for v in best_x],
         "cost": float(r.cost[0]),

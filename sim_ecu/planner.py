@@ -11,11 +11,10 @@ cornering limit binds), which makes the profile consistent around the lap.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
 
 import numpy as np
 
-from sim_ecu.track import Track, default_track
+from sim_ecu.track import Track
 from sim_ecu.vehicle import AIR_DENSITY, G, VehicleParams
 
 
@@ -73,9 +72,3 @@ def plan_speed(
     a_ref = (v_next**2 - v_ref**2) / (2.0 * ds)
     lap_time = float(np.sum(2.0 * ds / (v_ref + v_next)))
     return SpeedProfile(v_ref, a_ref, grip_fraction, lap_time)
-
-
-@lru_cache(maxsize=8)
-def default_profile(grip_fraction: float = 0.85) -> SpeedProfile:
-    """Profile of the default track for the nominal car (cached)."""
-    return plan_speed(default_track(), VehicleParams(), grip_fraction)

@@ -7,9 +7,9 @@ import json
 import sys
 from pathlib import Path
 
+from hil_bridge.commands.bench import RESULTS, write_result
 from hil_bridge.errors import UserError
 
-RESULTS = Path("bench/results")
 FIG6 = ("study1", "study2", "study3")
 FIG7 = ("D+1%", "D+5%", "D+10%")
 
@@ -41,7 +41,6 @@ def register(bsub, common) -> None:
 
 def run_bridge(args: argparse.Namespace) -> int:
     from hil_bridge.bench_bridge import run_bridge_bench
-    from hil_bridge.commands.bench import write_result
 
     res = run_bridge_bench()
     if not args.json:
@@ -53,7 +52,6 @@ def run_bridge(args: argparse.Namespace) -> int:
 
 
 def run_latency(args: argparse.Namespace) -> int:
-    from hil_bridge.commands.bench import write_result
     from tuner.bench.latency import run_latency as latency
 
     res = latency(repeats=args.repeats)
@@ -90,7 +88,6 @@ def nominal_optimum() -> float:
 
 
 def run_regret(args: argparse.Namespace) -> int:
-    from hil_bridge.commands.bench import write_result
     from hil_bridge.objectives import sim_cost
     from tuner.bench.regret import LABELS, METHODS, regret_study, summarise
 

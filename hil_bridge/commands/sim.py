@@ -39,7 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     import numpy as np
 
-    from sim_ecu.lap import simulate_laps
+    from sim_ecu.lap import simulate_scenario
     from sim_ecu.scenarios import get_scenario
     from tuner.objective import DEFAULT_WEIGHTS
 
@@ -48,8 +48,8 @@ def run(args: argparse.Namespace) -> int:
     weights = parse_weights_arg(args.weights) or DEFAULT_WEIGHTS
     traces_path = writable_path(args.traces, "--traces") if args.traces else None
     plot_path = writable_path(args.plot, "--plot") if args.plot else None
-    res = simulate_laps(
-        theta[None, :], sc.params, effects=sc.effects, failure_cost=args.failure_cost,
+    res = simulate_scenario(
+        theta[None, :], sc.name, failure_cost=args.failure_cost,
         weights=weights, traces=bool(traces_path or plot_path),
     )
     row = {"scenario": sc.name, "theta": theta.tolist(), **res.row(0)}
