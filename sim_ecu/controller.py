@@ -12,7 +12,8 @@ first-order output filter. With the heuristic rules a production controller has:
 - gains are scheduled with speed: the e_y-loop terms scale with (v₀/v)² and the heading loop with
   v₀/v (v₀ = ``v_schedule``), which keeps the poles of the kinematic tracking-error dynamics
   ë_y ≈ v²/L·δ independent of speed, so one θ serves the 20 m/s turns and the 44 m/s straights;
-- the heading loop acts on e_ψ plus the nominal steady-state sideslip (see :func:`sideslip_ss`).
+- the heading loop acts on e_ψ plus the nominal steady-state sideslip (see
+  :meth:`SteeringModel.sideslip`).
 
 Feedforward: δ_FFW = κ_ref·(L + K_us·v²), the steady-state steering of the *nominal* car (kinematic
 part plus understeer gradient). The controller never knows the plant it drives: every scenario is
@@ -29,7 +30,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from sim_ecu.vehicle import VehicleParams, throttle_for_force
+from sim_ecu.vehicle import Drivetrain, VehicleParams
 
 
 class ThetaSpec(NamedTuple):
@@ -112,67 +113,101 @@ def gains_from_theta(theta: np.ndarray, dt: float, scalar: bool) -> Gains:
     return g
 
 
-class LateralState(NamedTuple):
-    integ: object  # integral contribution (rad)
-    d_filt: object  # filtered ė_y (m/s)
-    out: object  # output-filter state (rad)
-    e_prev: object  # previous measured e_y
-    delta_prev: object  # previous steering command
-    saturated: object  # 1.0 if the last command hit a limit, else 0.0
+class SteeringModel:
+    """The nominal car's steady-state steering, which the controller uses in place of the plant.
 
-
-def feedforward(xp, kappa, v, nominal: VehicleParams):
-    """δ_FFW = κ·(L + K_us·v²) of the nominal car."""
-    return kappa * (nominal.wheelbase + nominal.understeer_gradient * v * v)
-
-
-def sideslip_ss(kappa, v, nominal: VehicleParams):
-    """Steady-state body sideslip β = κ·(l_r − m·l_f·v²/(L·C_αr)) of the linear nominal car.
-
-    A car cornering at steady state points *off* the path tangent by −β, so the heading loop acts
-    on e_ψ + β: without it the heading loop fights the car's natural sideslip in every turn.
+    Coefficients bound once from the nominal :class:`VehicleParams` (its properties recompute the
+    cornering stiffnesses on every access, which is too slow for every controller period).
     """
-    return kappa * (nominal.lr - nominal.m * nominal.lf * v * v
-                    / (nominal.wheelbase * nominal.cornering_stiffness[1]))
+
+    __slots__ = ("_l_car", "_lr", "_m_lf", "understeer", "wheelbase")
+
+    def __init__(self, nominal: VehicleParams) -> None:
+        self.wheelbase = nominal.wheelbase
+        self.understeer = nominal.understeer_gradient
+        self._lr, self._m_lf = nominal.lr, nominal.m * nominal.lf
+        self._l_car = nominal.wheelbase * nominal.cornering_stiffness[1]
+
+    def feedforward(self, kappa, v):
+        """δ_FFW = κ·(L + K_us·v²) of the nominal car."""
+        return kappa * (self.wheelbase + self.understeer * v * v)
+
+    def sideslip(self, kappa, v):
+        """Steady-state body sideslip β = κ·(l_r − m·l_f·v²/(L·C_αr)) of the linear nominal car.
+
+        A car cornering at steady state points *off* the path tangent by −β, so the heading loop
+        acts on e_ψ + β: without it the heading loop fights the car's natural sideslip in every turn.
+        """
+        return kappa * (self._lr - self._m_lf * v * v / self._l_car)
 
 
-def lateral_step(xp, st: LateralState, e_y, e_psi, kappa, v, g: Gains, c: ControllerConfig,
-                 nominal: VehicleParams):
-    """One controller period of the lateral controller → (δ command, new state).
+class LateralController:
+    """The lateral controller of one batch of cars: gains, settings and the per-car state.
 
-    ``kappa`` is the reference curvature at the preview point (see ``ControllerConfig.preview``).
+    State (floats on the scalar path, arrays of the batch otherwise): ``integ`` the integral
+    contribution (rad), ``d_filt`` the filtered ė_y (m/s), ``out`` the output-filter state (rad),
+    ``e_prev`` the previous measured e_y, ``delta_prev`` the previous command, ``saturated`` 1.0 if
+    the last command hit a limit. Lap start: integrator reset, filters at rest, δ at its
+    feedforward value.
     """
-    dt = c.dt
-    d_filt = st.d_filt + g.a_d * ((e_y - st.e_prev) / dt - st.d_filt)
-    run_i = (xp.abs(e_y) < c.integrate_below) * (1.0 - st.saturated)
-    integ = xp.clip(st.integ + run_i * g.ki * e_y * dt, -c.i_limit, c.i_limit)
-    q = c.v_schedule / xp.maximum(v, 5.0)  # gain scheduling: speed-invariant kinematic poles
-    u = -(q * q * (g.kp * e_y + integ + g.kd * d_filt)
-          + q * g.kpsi * (e_psi + sideslip_ss(kappa, v, nominal)))
-    out = st.out + g.a_out * (u - st.out)
-    raw = feedforward(xp, kappa, v, nominal) + out
-    cmd = xp.clip(raw, -c.delta_max, c.delta_max)
-    step = c.delta_rate * dt
-    cmd = xp.clip(cmd, st.delta_prev - step, st.delta_prev + step)
-    saturated = 1.0 * (xp.abs(cmd - raw) > 1e-9)
-    return cmd, LateralState(integ, d_filt, out, e_y, cmd, saturated)
+
+    STATE = ("integ", "d_filt", "out", "e_prev", "delta_prev", "saturated")
+    __slots__ = (*STATE, "g", "_xp", "_c", "_model", "_step")
+
+    def __init__(self, xp, gains: Gains, c: ControllerConfig, model: SteeringModel,
+                 kappa0: float, v0: float, like) -> None:
+        self._xp, self.g, self._c, self._model = xp, gains, c, model
+        self._step = c.delta_rate * c.dt
+        zero = 0.0 * like
+        self.integ = self.d_filt = self.out = self.e_prev = self.saturated = zero
+        self.delta_prev = model.feedforward(kappa0, v0) + zero
+
+    def step(self, e_y, e_psi, kappa, v):
+        """One controller period → the δ command.
+
+        ``kappa`` is the reference curvature at the preview point (see ``ControllerConfig.preview``).
+        """
+        xp, g, c, model = self._xp, self.g, self._c, self._model
+        dt = c.dt
+        d_filt = self.d_filt + g.a_d * ((e_y - self.e_prev) / dt - self.d_filt)
+        run_i = (xp.abs(e_y) < c.integrate_below) * (1.0 - self.saturated)
+        integ = xp.clip(self.integ + run_i * g.ki * e_y * dt, -c.i_limit, c.i_limit)
+        q = c.v_schedule / xp.maximum(v, 5.0)  # gain scheduling: speed-invariant kinematic poles
+        u = -(q * q * (g.kp * e_y + integ + g.kd * d_filt)
+              + q * g.kpsi * (e_psi + model.sideslip(kappa, v)))
+        out = self.out + g.a_out * (u - self.out)
+        raw = model.feedforward(kappa, v) + out
+        cmd = xp.clip(raw, -c.delta_max, c.delta_max)
+        prev = self.delta_prev
+        cmd = xp.clip(cmd, prev - self._step, prev + self._step)
+        self.saturated = 1.0 * (xp.abs(cmd - raw) > 1e-9)
+        self.integ, self.d_filt, self.out, self.e_prev, self.delta_prev = integ, d_filt, out, e_y, cmd
+        return cmd
+
+    def take(self, idx) -> None:
+        """Keep only the cars ``idx`` (batch compaction)."""
+        for name in self.STATE:
+            setattr(self, name, getattr(self, name)[idx])
+        self.g = Gains(*(a[idx] for a in self.g))
 
 
-def lateral_initial(xp, e_y, kappa, v, nominal: VehicleParams, like) -> LateralState:
-    """Lap-start state: integrator reset, filters at rest, δ at its feedforward value."""
-    zero = 0.0 * like
-    ffw = feedforward(xp, kappa, v, nominal) + zero
-    return LateralState(zero, zero, zero, e_y + zero, ffw, zero)
+class SpeedController:
+    """Speed controller: feedforward m·a_ref plus PI on the speed error, through the nominal
+    drive-train inverse to a pedal command τ. State: the integrator (m/s²)."""
 
+    __slots__ = ("_c", "_drivetrain", "_m", "_xp", "integ")
 
-class SpeedState(NamedTuple):
-    integ: object
+    def __init__(self, xp, c: ControllerConfig, nominal: VehicleParams, like) -> None:
+        self._xp, self._c, self._m = xp, c, nominal.m
+        self._drivetrain = Drivetrain(xp, nominal)
+        self.integ = 0.0 * like
 
+    def step(self, v, v_ref, a_ref):
+        """One controller period → τ."""
+        c = self._c
+        err = v_ref - v
+        self.integ = integ = self._xp.clip(self.integ + c.kv_i * err * c.dt, -2.0, 2.0)
+        return self._drivetrain.throttle(self._m * (a_ref + c.kv * err + integ), v)
 
-def longitudinal_step(xp, st: SpeedState, v, v_ref, a_ref, c: ControllerConfig,
-                      nominal: VehicleParams):
-    """Speed controller: feedforward m·a_ref plus PI on the speed error → (τ, new state)."""
-    err = v_ref - v
-    integ = xp.clip(st.integ + c.kv_i * err * c.dt, -2.0, 2.0)
-    force = nominal.m * (a_ref + c.kv * err + integ)
-    return throttle_for_force(xp, force, v, nominal), SpeedState(integ)
+    def take(self, idx) -> None:
+        self.integ = self.integ[idx]

@@ -10,7 +10,7 @@ floats, :data:`~sim_ecu.xp.SCALAR`, ~10× faster at n = 1 and what the ECU steps
 - A lap ends *completed* when the matched arc length reaches one lap length, or *failed* as soon as
   the measured |e_y| exceeds ``fail_e_y`` (3 m) or the lap takes longer than ``max_time_factor``
   × the planned lap time. A failed lap costs ``failure_cost`` (0.5 in the simulation studies).
-- J comes from :func:`tuner.objective.cost_terms` over the samples of the lap (k = 0 … N−1, taken
+- J comes from :func:`tuner.objective.cost_rows` (the batch form of ``cost_terms``) over the samples of the lap (k = 0 … N−1, taken
   at the start of each controller period), from the *measured* e_y, e_ψ (what the ECU streams) and
   the commanded δ.
 """
@@ -26,21 +26,19 @@ import numpy as np
 
 from sim_ecu.controller import (
     ControllerConfig,
-    LateralState,
-    SpeedState,
+    LateralController,
+    SpeedController,
+    SteeringModel,
     gains_from_theta,
-    lateral_initial,
-    lateral_step,
-    longitudinal_step,
     validate_theta,
 )
-from sim_ecu.matcher import ReferenceTable, interpolate, match
+from sim_ecu.matcher import ReferenceTable, curvature_at, match
 from sim_ecu.planner import plan_speed
 from sim_ecu.scenarios import NOMINAL, PlantEffects, get_scenario
 from sim_ecu.track import TrackSpec, default_track
-from sim_ecu.vehicle import VehicleParams, derivative_kernel, longitudinal_force
+from sim_ecu.vehicle import Drivetrain, VehicleParams, derivative_kernel
 from sim_ecu.xp import SCALAR, VEC
-from tuner.objective import DEFAULT_WEIGHTS, cost_terms
+from tuner.objective import DEFAULT_WEIGHTS, cost_rows
 
 FAIL_E_Y = 3.0
 TRACE_KEYS = ("t", "s", "x", "y", "v", "e_y", "e_psi", "delta")
@@ -64,6 +62,7 @@ class LapSetup:
 
 
 _REF_CACHE: dict = {}
+_STEERING = SteeringModel(NOMINAL)  # every scenario is controlled with the nominal model
 
 
 def _plan(spec: TrackSpec, grip: float):
@@ -132,42 +131,41 @@ class ClosedLoop:
         ny, npsi = measurement_noise(effects, self.max_steps + 1, c.dt)
         self.noise_y = ny.tolist() if self.scalar else ny
         self.noise_psi = npsi.tolist() if self.scalar else npsi
-        self.gains = gains_from_theta(theta, c.dt, self.scalar)
         self._f = derivative_kernel(xp, params)
+        self.drivetrain = Drivetrain(xp, params)
+        self._actuator = effects.actuator_lag > 0.0 or effects.actuator_rate is not None
         self.k = 0
         # flying start on the path at the planned speed
-        tab = self.ref.table(xp)
+        x0, y0, psi0, kappa0, v0 = (float(self.ref.columns[k][0]) for k in ("x", "y", "psi", "kappa", "v"))
         one = 1.0 if self.scalar else np.ones(self.n)
-        v0 = tab["v"][0]
-        self.px, self.py, self.psi = tab["x"][0] * one, tab["y"][0] * one, tab["psi"][0] * one
-        self.vx, self.vy, self.w = v0 * one, 0.0 * one, v0 * tab["kappa"][0] * one
+        self.px, self.py, self.psi = x0 * one, y0 * one, psi0 * one
+        self.vx, self.vy, self.w = v0 * one, 0.0 * one, v0 * kappa0 * one
         self.s = -v0 * c.dt * one  # so that the first match searches from s = 0
-        self.lat = lateral_initial(xp, 0.0 * one, tab["kappa"][0], v0, NOMINAL, one)
-        self.lon = SpeedState(0.0 * one)
-        self.delta_act = self.lat.delta_prev
+        gains = gains_from_theta(theta, c.dt, self.scalar)
+        self.lateral = LateralController(xp, gains, c, _STEERING, kappa0, v0, one)
+        self.speed = SpeedController(xp, c, NOMINAL, one)
+        self.delta_act = self.lateral.delta_prev
 
     def step(self):
         """Sample k → ``(e_y, e_psi, delta, s, v, x, y)``, then integrate to k+1."""
-        xp, c, p, k = self.xp, self.cfg, self.params, self.k
+        xp, c, k = self.xp, self.cfg, self.k
         s, e_y, e_psi, _, v_ref, a_ref = match(
             xp, self.ref, self.px, self.py, self.psi, self.s + self.vx * c.dt
         )
         e_y = e_y + self.noise_y[k]
         e_psi = e_psi + self.noise_psi[k]
-        (kappa_ff,) = interpolate(xp, self.ref, s + self.vx * c.preview, ("kappa",))
-        delta, self.lat = lateral_step(
-            xp, self.lat, e_y, e_psi, kappa_ff, self.vx, self.gains, c, NOMINAL
-        )
-        tau, self.lon = longitudinal_step(xp, self.lon, self.vx, v_ref, a_ref, c, NOMINAL)
+        kappa_ff = curvature_at(xp, self.ref, s + self.vx * c.preview)
+        delta = self.lateral.step(e_y, e_psi, kappa_ff, self.vx)
+        tau = self.speed.step(self.vx, v_ref, a_ref)
         sample = (e_y, e_psi, delta, s, self.vx, self.px, self.py)
-        self._advance(delta, longitudinal_force(xp, tau, self.vx, p))
+        self._advance(delta, self.drivetrain.force(tau, self.vx))
         self.s = s - self.vx * c.dt  # the next match searches from here + v·dt
         self.k = k + 1
         return sample
 
     def _advance(self, delta_cmd, Fx) -> None:
         xp, dt, eff = self.xp, self.cfg.dt, self.effects
-        if eff.actuator_lag > 0.0 or eff.actuator_rate is not None:
+        if self._actuator:
             target = self.delta_act + (delta_cmd - self.delta_act) * (dt / (eff.actuator_lag + dt))
             if eff.actuator_rate is not None:
                 r = eff.actuator_rate * dt
@@ -196,9 +194,8 @@ class ClosedLoop:
         """Keep only the cars ``idx`` (batch compaction once some laps have ended)."""
         for name in ("px", "py", "psi", "vx", "vy", "w", "s", "delta_act"):
             setattr(self, name, getattr(self, name)[idx])
-        self.lat = LateralState(*(a[idx] for a in self.lat))
-        self.lon = SpeedState(*(a[idx] for a in self.lon))
-        self.gains = type(self.gains)(*(a[idx] for a in self.gains))
+        self.lateral.take(idx)
+        self.speed.take(idx)
         self.n = len(idx)
 
 
@@ -279,9 +276,7 @@ def _run(theta, params, effects, setup, failure_cost, weights, want_traces) -> L
         out = _run_scalar(SingleLap(theta, params, effects, setup), rec_keys)
     else:
         out = _run_batch(ClosedLoop(theta, params, effects, setup), rec_keys)
-    rec, n_samples, completed, lap_time = out
-    return _score(rec, n_samples, completed, lap_time, setup.control.dt, failure_cost, weights,
-                  want_traces)
+    return _score(*out, setup.control.dt, failure_cost, weights, want_traces)
 
 
 _COL = {"e_y": 0, "e_psi": 1, "delta": 2, "s": 3, "v": 4, "x": 5, "y": 6}  # step() sample order
@@ -323,6 +318,7 @@ class SingleLap:
         self.n_samples = 0
         self.lap_time = float("nan")
         self._s_prev = 0.0
+        self._fail_e_y, self._max_steps = setup.fail_e_y, self.loop.max_steps
 
     @property
     def progress(self) -> float:
@@ -330,32 +326,40 @@ class SingleLap:
         return min(max(self._s_prev / self.length, 0.0), 1.0)
 
     def step(self) -> LapSample | None:
+        row = self.next_row()
+        return None if row is None else _as_sample(LapSample, row)
+
+    def next_row(self) -> tuple | None:
+        """:meth:`step`'s sample as a plain tuple in :class:`LapSample` order (no object built)."""
         if self.outcome is not None:
             return None
         loop = self.loop
         k = loop.k
         e_y, e_psi, delta, s, v, x, y = loop.step()
-        dt = loop.cfg.dt
         if s >= self.length:
             self.outcome, self.n_samples = "completed", k
-            self.lap_time = float(_end_of_lap(k, s, self._s_prev, self.length, dt))
+            self.lap_time = float(_end_of_lap(k, s, self._s_prev, self.length, loop.cfg.dt))
             return None
         self._s_prev = s
-        if abs(e_y) > loop.setup.fail_e_y or k == loop.max_steps:
-            self.outcome, self.n_samples, self.lap_time = "failed", k, k * dt
-        return LapSample(k, e_y, e_psi, delta, s, v, x, y)
+        if abs(e_y) > self._fail_e_y or k == self._max_steps:
+            self.outcome, self.n_samples, self.lap_time = "failed", k, k * loop.cfg.dt
+        return (k, e_y, e_psi, delta, s, v, x, y)
+
+
+_as_sample = tuple.__new__  # tuple → LapSample without NamedTuple's Python-level __new__
 
 
 def _run_scalar(lap: SingleLap, rec_keys):
     """One car on Python floats: the bookkeeping stays out of numpy too (it would dominate)."""
     rows = []
-    while (sample := lap.step()) is not None:
-        rows.append(sample)
+    while (row := lap.next_row()) is not None:
+        rows.append(row)
     cols = [_COL[k] + 1 for k in rec_keys]  # LapSample has k first
     arr = np.array(rows, dtype=float).reshape(len(rows), len(LapSample._fields))
     rec = {key: arr[:, c, None] for key, c in zip(rec_keys, cols)}  # [step, 1]
+    max_e = np.max(np.abs(arr[:, 1]), initial=0.0)  # the lap's samples, incl. a failing one
     return (rec, np.array([lap.n_samples]), np.array([lap.outcome == "completed"]),
-            np.array([lap.lap_time]))
+            np.array([lap.lap_time]), np.array([max_e]))
 
 
 def _run_batch(loop: ClosedLoop, rec_keys):
@@ -365,16 +369,19 @@ def _run_batch(loop: ClosedLoop, rec_keys):
     rec = {k: np.empty((loop.max_steps + 1, n)) for k in rec_keys}
     n_samples = np.zeros(n, dtype=int)
     lap_time = np.full(n, np.nan)
+    max_e = np.zeros(n)
     completed = np.zeros(n, dtype=bool)
     ids = np.arange(n)  # cars still running, in the loop's order
     s_prev = np.zeros(n)  # arc length at the previous sample, aligned with ids
+    run_max = np.zeros(n)  # max |e_y| over the samples before this one, aligned with ids
     for k in range(loop.max_steps + 1):
         sample = loop.step()
         for key in rec_keys:
             rec[key][k, ids] = sample[_COL[key]]
-        s_now = sample[3]
+        s_now, abs_e_y = sample[3], np.abs(sample[0])
         done = s_now >= L
-        finished = done | (np.abs(sample[0]) > fail)
+        finished = done | (abs_e_y > fail)
+        new_max = np.maximum(run_max, abs_e_y)
         if k == loop.max_steps:
             finished[:] = True
         if finished.any():
@@ -384,30 +391,35 @@ def _run_batch(loop: ClosedLoop, rec_keys):
             lap_time[fin] = np.where(
                 done[finished], _end_of_lap(k, s_now[finished], s_prev[finished], L, dt), k * dt
             )
+            # a completed lap's max is over its samples; a failed one's includes the failing sample
+            max_e[fin] = np.where(done[finished], run_max[finished], new_max[finished])
             keep = ~finished
             if not keep.any():
                 break
-            ids, s_now = ids[keep], s_now[keep]
+            ids, s_now, new_max = ids[keep], s_now[keep], new_max[keep]
             loop.take(np.flatnonzero(keep))
-        s_prev = s_now
-    return rec, n_samples, completed, lap_time
+        s_prev, run_max = s_now, new_max
+    return rec, n_samples, completed, lap_time, max_e
 
 
-def _score(rec, n_samples, completed, lap_time, dt, failure_cost, weights, want_traces) -> LapResults:
+def _score(rec, n_samples, completed, lap_time, max_e, dt, failure_cost, weights,
+           want_traces) -> LapResults:
+    """J and its terms for every car, scored in groups of equal length (the laps of a batch end
+    within a few samples of each other, so this is a few calls instead of one per car)."""
     n = len(n_samples)
     terms = np.full((4, n), np.nan)
-    max_e = np.full(n, np.nan)
-    traces = [] if want_traces else None
-    by_car = {k: np.ascontiguousarray(v.T) for k, v in rec.items()}  # rows contiguous per car
-    for i in range(n):
-        m = n_samples[i]
-        ey, ep, de = by_car["e_y"][i, :m], by_car["e_psi"][i, :m], by_car["delta"][i, :m]
-        if m >= 3:
-            t = cost_terms(ey, ep, de, dt, weights)
-            terms[:, i] = (t.cost, t.e_y_rms, t.e_psi_rms, t.ddelta_rms)
-        max_e[i] = float(np.max(np.abs(by_car["e_y"][i, : m + 1])))  # incl. a failing sample
-        if want_traces:
-            tr = {k: by_car[k][i, :m].copy() for k in by_car}
+    for m in np.unique(n_samples[n_samples >= 3]):
+        cars = np.flatnonzero(n_samples == m)
+        # np.take along the car axis is ~10× faster than fancy indexing here
+        rows = cost_rows(*(np.take(rec[k][:m], cars, axis=1).T for k in ("e_y", "e_psi", "delta")),
+                         dt, weights)
+        terms[:, cars] = np.stack(rows)
+    traces = None
+    if want_traces:
+        traces = []
+        for i in range(n):
+            m = n_samples[i]
+            tr = {k: rec[k][:m, i].copy() for k in rec}
             tr["t"] = np.arange(m) * dt
             traces.append(tr)
     cost = np.where(completed, terms[0], failure_cost)

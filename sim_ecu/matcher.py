@@ -20,17 +20,35 @@ from sim_ecu.track import Track
 from sim_ecu.xp import SCALAR, wrap_angle
 
 NEWTON_STEPS = 1
+COLUMNS = ("x", "y", "psi", "kappa", "v", "a")
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """One namespace's form of the waypoint table: values and forward differences per segment."""
+
+    values: object
+    slopes: object
+    kappa: object
+    kappa_slope: object
 
 
 @dataclass(frozen=True)
 class ReferenceTable:
-    """Waypoints (x, y, ψ, κ, v, a) with one wrap-around sample appended, in array and list form."""
+    """Waypoints (x, y, ψ, κ, v, a) with one wrap-around sample appended.
+
+    Held in two layouts, one per namespace: numpy arrays [6, n+1] for batches (a fancy
+    index takes all six columns for every car at once) and a list of 6-tuples for the scalar path
+    (tuple indexing is what Python floats do fastest). Each comes with its forward differences,
+    so an interpolation is one multiply-add per column.
+    """
 
     length: float
     ds: float
     n: int
     columns: dict  # name -> np.ndarray of n+1 samples
-    lists: dict  # name -> list of n+1 Python floats (fast indexing on the scalar path)
+    vec: _Layout
+    scalar: _Layout
 
     @classmethod
     def build(cls, track: Track, profile: SpeedProfile) -> ReferenceTable:
@@ -46,16 +64,16 @@ class ReferenceTable:
         for k, v in cols.items():
             first = v[0] + (2.0 * np.pi if k == "psi" else 0.0)
             wrapped[k] = np.append(np.asarray(v, dtype=float), first)
-        return cls(
-            track.length,
-            track.ds,
-            len(track.s),
-            wrapped,
-            {k: v.tolist() for k, v in wrapped.items()},
+        values = np.stack([wrapped[k] for k in COLUMNS])  # [6, n+1]
+        slopes = np.diff(values, axis=1)  # [6, n]
+        vec = _Layout(values, slopes, values[3].copy(), slopes[3].copy())
+        scalar = _Layout(
+            [tuple(r) for r in values.T.tolist()],
+            [tuple(r) for r in slopes.T.tolist()],
+            values[3].tolist(),
+            slopes[3].tolist(),
         )
-
-    def table(self, xp) -> dict:
-        return self.lists if xp is SCALAR else self.columns
+        return cls(track.length, track.ds, len(track.s), wrapped, vec, scalar)
 
 
 def _locate(xp, ref: ReferenceTable, s):
@@ -65,12 +83,21 @@ def _locate(xp, ref: ReferenceTable, s):
     return i, u - i
 
 
-def interpolate(xp, ref: ReferenceTable, s, keys=("x", "y", "psi", "kappa", "v", "a")):
-    """Reference columns ``keys`` at unwrapped arc length ``s`` (any number of laps)."""
+def reference_at(xp, ref: ReferenceTable, s):
+    """``(x, y, ψ, κ, v, a)`` of the reference at unwrapped arc length ``s`` (any number of laps)."""
     i, f = _locate(xp, ref, s)
-    tab = ref.table(xp)
-    j = i + 1
-    return [tab[key][i] + f * (tab[key][j] - tab[key][i]) for key in keys]
+    if xp is SCALAR:  # unrolled: a loop over six floats costs 2.4× as much
+        r, d = ref.scalar.values[i], ref.scalar.slopes[i]
+        return (r[0] + f * d[0], r[1] + f * d[1], r[2] + f * d[2],
+                r[3] + f * d[3], r[4] + f * d[4], r[5] + f * d[5])
+    return ref.vec.values[:, i] + f * ref.vec.slopes[:, i]  # [6, batch]
+
+
+def curvature_at(xp, ref: ReferenceTable, s):
+    """κ of the reference at unwrapped arc length ``s`` (the feedforward's preview point)."""
+    i, f = _locate(xp, ref, s)
+    lay = ref.scalar if xp is SCALAR else ref.vec
+    return lay.kappa[i] + f * lay.kappa_slope[i]
 
 
 def match(xp, ref: ReferenceTable, px, py, psi, s_guess):
@@ -80,16 +107,16 @@ def match(xp, ref: ReferenceTable, px, py, psi, s_guess):
     """
     s = s_guess
     for _ in range(NEWTON_STEPS):
-        xr, yr, pr, kr = interpolate(xp, ref, s, ("x", "y", "psi", "kappa"))
+        xr, yr, pr, kr, _, _ = reference_at(xp, ref, s)
         c, sn = xp.cos(pr), xp.sin(pr)
         dx, dy = px - xr, py - yr
         e_y = -dx * sn + dy * c
         s = s + (dx * c + dy * sn) / (1.0 - kr * e_y)
-    xr, yr, pr, kr, vr, ar = interpolate(xp, ref, s)
+    xr, yr, pr, kr, vr, ar = reference_at(xp, ref, s)
     c, sn = xp.cos(pr), xp.sin(pr)
     e_y = -(px - xr) * sn + (py - yr) * c
     e_psi = wrap_angle(xp, psi - pr)
     return s, e_y, e_psi, kr, vr, ar
 
 
-__all__ = ["ReferenceTable", "interpolate", "match"]
+__all__ = ["COLUMNS", "ReferenceTable", "curvature_at", "match", "reference_at"]

@@ -125,23 +125,45 @@ def dynamics(x, delta, Fx, p: VehicleParams) -> np.ndarray:
     return np.stack(np.broadcast_arrays(*out), axis=-1)
 
 
-def longitudinal_force(xp, tau, vx, p: VehicleParams):
-    """Drive-train model F_x(τ, v): the net longitudinal force the front tyres deliver.
+class Drivetrain:
+    """Drive-train model F_x(τ, v): the net longitudinal force the front tyres deliver, and its
+    inverse. The plant's constants are bound once (the lap calls both every controller period).
 
     τ ∈ [−1, 1]: τ ≥ 0 is the throttle share of the available drive force min(F_traction, P/v),
     τ < 0 the brake share of ``brake_force``. Aerodynamic drag ½ρ·c_dA·v² and rolling resistance
     c_r·m·g are lumped into F_x (a simplification: they act on the body, not the front axle).
     """
-    v = xp.maximum(vx, 1.0)
-    drive = xp.minimum(p.traction_force, p.power / v)
-    force = xp.where(tau >= 0.0, tau * drive, tau * p.brake_force)
-    return force - 0.5 * AIR_DENSITY * p.cda * vx * vx - p.c_roll * p.m * G
+
+    __slots__ = ("_brake", "_drag", "_power", "_roll", "_traction", "_xp")
+
+    def __init__(self, xp, p: VehicleParams) -> None:
+        self._xp = xp
+        self._traction, self._power, self._brake = p.traction_force, p.power, p.brake_force
+        self._drag = 0.5 * AIR_DENSITY * p.cda
+        self._roll = p.c_roll * p.m * G
+
+    def _drive(self, vx):
+        return self._xp.minimum(self._traction, self._power / self._xp.maximum(vx, 1.0))
+
+    def force(self, tau, vx):
+        """Net longitudinal force for the pedal command τ at speed v_x."""
+        xp = self._xp
+        gross = xp.where(tau >= 0.0, tau * self._drive(vx), tau * self._brake)
+        return gross - self._drag * vx * vx - self._roll
+
+    def throttle(self, force, vx):
+        """The τ that yields the net force ``force`` (clipped to [−1, 1])."""
+        xp = self._xp
+        gross = force + self._drag * vx * vx + self._roll
+        tau = xp.where(gross >= 0.0, gross / self._drive(vx), gross / self._brake)
+        return xp.clip(tau, -1.0, 1.0)
+
+
+def longitudinal_force(xp, tau, vx, p: VehicleParams):
+    """F_x(τ, v) of :class:`Drivetrain`."""
+    return Drivetrain(xp, p).force(tau, vx)
 
 
 def throttle_for_force(xp, force, vx, p: VehicleParams):
     """Inverse of :func:`longitudinal_force`: the τ that yields the net force ``force`` (clipped)."""
-    v = xp.maximum(vx, 1.0)
-    drive = xp.minimum(p.traction_force, p.power / v)
-    gross = force + 0.5 * AIR_DENSITY * p.cda * vx * vx + p.c_roll * p.m * G
-    tau = xp.where(gross >= 0.0, gross / drive, gross / p.brake_force)
-    return xp.clip(tau, -1.0, 1.0)
+    return Drivetrain(xp, p).throttle(force, vx)

@@ -6,6 +6,9 @@ Python floats via :mod:`math`. numpy's per-call overhead (~1 µs) dominates at a
 a single lap through numpy runs ~10× slower than through floats — so a single θ, and the ECU
 which steps one car in real time, use :data:`SCALAR`; batches use :data:`VEC`. Only the functions
 the kernel needs are here.
+
+The scalar ``minimum``/``maximum``/``clip`` are plain conditionals: CPython's builtin ``min``/``max``
+parse their arguments as iterables and cost ~2.5× a Python-level comparison on two floats.
 """
 
 from __future__ import annotations
@@ -20,8 +23,16 @@ def _where(cond, a, b):
     return a if cond else b
 
 
+def _min(a, b):
+    return a if a < b else b  # noqa: FURB136 (builtin min is the slow path this avoids)
+
+
+def _max(a, b):
+    return a if a > b else b  # noqa: FURB136
+
+
 def _clip(a, lo, hi):
-    return lo if a < lo else (min(a, hi))
+    return lo if a < lo else (hi if a > hi else a)  # noqa: FURB136
 
 
 def _vec_floor_int(a):
@@ -55,8 +66,8 @@ SCALAR = SimpleNamespace(
     abs=abs,
     where=_where,
     clip=_clip,
-    minimum=min,
-    maximum=max,
+    minimum=_min,
+    maximum=_max,
     floor=math.floor,
     floor_int=math.floor,
     pi=math.pi,

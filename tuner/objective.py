@@ -26,14 +26,33 @@ class CostTerms:
     ddelta_rms: float
 
 
-def _rms(q: np.ndarray) -> float:
-    return float(np.sqrt(np.dot(q, q) / q.size))
+def _rms(q: np.ndarray) -> np.ndarray:
+    """RMS along the last axis (a row's result does not depend on the other rows)."""
+    return np.sqrt(np.sum(q * q, axis=-1) / q.shape[-1])
 
 
 def second_difference(delta: np.ndarray, dt: float) -> np.ndarray:
     """δ̈ by central second differences along the last axis: (δ[k+1] − 2δ[k] + δ[k−1]) / dt²."""
     d = np.asarray(delta, dtype=float)
     return (d[..., 2:] - 2.0 * d[..., 1:-1] + d[..., :-2]) / (dt * dt)
+
+
+def cost_rows(
+    e_y: np.ndarray,
+    e_psi: np.ndarray,
+    delta: np.ndarray,
+    dt: float,
+    weights: tuple[float, float, float] = DEFAULT_WEIGHTS,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(J, RMS e_y, RMS e_ψ, RMS δ̈)`` for laps of equal length, one per row of [n, N] arrays.
+
+    The batch simulator scores its laps with this in groups of equal N; :func:`cost_terms` is the
+    same computation on one lap.
+    """
+    w1, w2, w3 = (float(w) for w in weights)
+    ey, ep = _rms(np.asarray(e_y, dtype=float)), _rms(np.asarray(e_psi, dtype=float))
+    dd = _rms(second_difference(delta, dt))
+    return w1 * ey + w2 * ep + w3 * dd, ey, ep, dd
 
 
 def cost_terms(
@@ -53,11 +72,8 @@ def cost_terms(
         raise ValueError("a lap needs at least 3 samples to form δ̈")
     if not dt > 0:
         raise ValueError("dt must be positive")
-    w1, w2, w3 = (float(w) for w in weights)
-    ey = _rms(e_y)
-    ep = _rms(e_psi)
-    dd = _rms(second_difference(delta, dt))
-    return CostTerms(w1 * ey + w2 * ep + w3 * dd, ey, ep, dd)
+    rows = cost_rows(e_y[None], e_psi[None], delta[None], dt, weights)
+    return CostTerms(*(float(r[0]) for r in rows))
 
 
 def lap_cost(
