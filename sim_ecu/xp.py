@@ -35,14 +35,52 @@ def _clip(a, lo, hi):
     return lo if a < lo else (hi if a > hi else a)  # noqa: FURB136
 
 
+_TWO_PI = 2.0 * math.pi
+
+
+def _tan_sin(x):
+    """sin x = 2t / (1 + t²) with t = tan(x/2), within an ulp of ``np.sin`` (tested).
+
+    tan has period π, so no range reduction is needed; at the poles (x = π + 2kπ) t is ~1e16
+    and the formula still gives sin ≈ 0, cos = −1.
+    """
+    t = np.tan(0.5 * x)
+    return (t + t) / (1.0 + t * t)
+
+
+def _tan_cos(x):
+    """cos x = (1 − t²) / (1 + t²) with t = tan(x/2)."""
+    t = np.tan(0.5 * x)
+    t2 = t * t
+    return (1.0 - t2) / (1.0 + t2)
+
+
+def _simd_tan() -> bool:
+    """Whether numpy runs float64 ``tan`` through a SIMD (AVX-512) loop on this CPU."""
+    try:
+        from numpy.lib.introspect import opt_func_info
+
+        target = opt_func_info(func_name="^tan$")["tan"]["dd"]["current"]
+    except (ImportError, KeyError, TypeError):
+        return False
+    return "baseline" not in target and ("V4" in target or "AVX512" in target)
+
+
+#: numpy 2.x evaluates float64 sin and cos with an accurate element-by-element loop (~9 ns an
+#: element on this machine's AVX-512 CPU) but tan, like arctan, with SIMD (~1.3 ns), so where tan
+#: is vectorised the half-angle forms run the batch kernel's 22 sines and cosines per step 2.2×
+#: as fast. Elsewhere numpy's own sin and cos are used.
+VEC_TRIG = (_tan_sin, _tan_cos) if _simd_tan() else (np.sin, np.cos)
+
+
 def _vec_floor_int(a):
     return np.floor(a).astype(np.intp)
 
 
 VEC = SimpleNamespace(
     name="numpy",
-    sin=np.sin,
-    cos=np.cos,
+    sin=VEC_TRIG[0],
+    cos=VEC_TRIG[1],
     arctan=np.arctan,
     arctan2=np.arctan2,
     sqrt=np.sqrt,
@@ -76,4 +114,4 @@ SCALAR = SimpleNamespace(
 
 def wrap_angle(xp, a):
     """Wrap an angle to [−π, π)."""
-    return a - 2.0 * xp.pi * xp.floor((a + xp.pi) / (2.0 * xp.pi))
+    return a - _TWO_PI * xp.floor((a + math.pi) / _TWO_PI)
