@@ -23,6 +23,7 @@ from hil_bridge.errors import UserError
 from sim_ecu.ecu import SimEcu, SimEcuError
 from sim_ecu.ecu import open_bus as _open_ecu_bus
 from sim_ecu.faults import NO_FAULTS, FaultInjection
+from sim_ecu.lap import LapSetup
 
 DEFAULT_SCENARIO = "test-vehicle"
 
@@ -43,6 +44,7 @@ def embedded_car(
     *,
     heartbeat_timeout: float = 0.2,
     faults: FaultInjection = NO_FAULTS,
+    setup: LapSetup = LapSetup(),
 ) -> Iterator[EmbeddedCar]:
     """Start a SimEcu on a new virtual channel; yields the car (tests use ``.ecu``)."""
     # no trailing digits: python-can's log writers read them as a channel number (BLF: ≤ 65535)
@@ -53,7 +55,7 @@ def embedded_car(
         try:
             ecu = SimEcu(
                 ecu_bus, scenario=scenario, time_scale=time_scale,
-                heartbeat_timeout=heartbeat_timeout, faults=faults,
+                heartbeat_timeout=heartbeat_timeout, faults=faults, setup=setup,
             )
         except SimEcuError as exc:
             raise UserError(str(exc)) from None

@@ -180,6 +180,8 @@ class SimEcu:
     ``bus``: a python-can bus the caller owns; or ``interface``/``channel`` (+ ``bus_kwargs``) to
     open one the ECU owns and shuts down. ``time_scale``: 1 = real time, > 1 faster, 0 = as fast
     as possible. ``heartbeat_timeout``: seconds of missing HB_TOOL before the fallback.
+    ``setup``: the lap's track, plan, controller settings and the ECU's own deviation limit
+    (``fail_e_y``; a test sets it beyond 3 m to emulate an ECU that does not enforce it).
     """
 
     def __init__(
@@ -190,6 +192,7 @@ class SimEcu:
         time_scale: float = 1.0,
         heartbeat_timeout: float = 0.2,
         faults: FaultInjection = NO_FAULTS,
+        setup: LapSetup = LapSetup(),
         interface: str | None = None,
         channel: str | None = None,
         **bus_kwargs: object,
@@ -215,11 +218,10 @@ class SimEcu:
         self.faults = faults
         # Build the track, speed plan and noise now (cached for every lap): done lazily at the
         # first START it took over a second in the VM, and the lap's first sample came too late.
-        SingleLap(SAFE_THETA_NORMALISED, self.scenario.params, self.scenario.effects, LapSetup())
+        SingleLap(SAFE_THETA_NORMALISED, self.scenario.params, self.scenario.effects, setup)
         self.codec = Codec()
         self.stats = EcuStats()
-        self._setup = LapSetup()
-        self._setup.reference()  # build (and cache) the reference path now, not at START
+        self._setup = setup
         self._dt = self._setup.control.dt
         self._tool_ids = {message(n).frame_id: n for n in _TOOL_MESSAGES}
         self._assembler = ParamSetAssembler()

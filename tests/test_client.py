@@ -19,7 +19,7 @@ import can
 import numpy as np
 import pytest
 
-from dbc import AbortReason, Codec, NackReason, quantise
+from dbc import AbortReason, Codec, LapState, NackReason, quantise
 from hil_bridge.client import (
     AckTimeout,
     EcuClient,
@@ -33,7 +33,7 @@ from hil_bridge.mcap_log import EventKind, McapLogReader, McapLogWriter
 from hil_bridge.recorder import LapRecorder
 from sim_ecu.controller import to_normalised, to_physical
 from sim_ecu.faults import NO_FAULTS, FaultInjection
-from sim_ecu.lap import simulate_laps
+from sim_ecu.lap import LapSetup, simulate_laps
 from sim_ecu.scenarios import get_scenario
 
 GOOD = [0.5, 0.1, 0.5, 0.5, 0.3, 0.05]  # completes a test-vehicle lap
@@ -67,8 +67,8 @@ class Sniffer:
 
 @asynccontextmanager
 async def connected(faults: FaultInjection = NO_FAULTS, *, time_scale: float = 0.0,
-                    sniff: bool = False, **client_kwargs):
-    with embedded_car("test-vehicle", time_scale, faults=faults) as car:
+                    sniff: bool = False, setup: LapSetup = LapSetup(), **client_kwargs):
+    with embedded_car("test-vehicle", time_scale, faults=faults, setup=setup) as car:
         sniffer = Sniffer(car.channel) if sniff else None
         client = EcuClient(car.bus, **client_kwargs)
         await client.start()
@@ -303,10 +303,7 @@ async def test_a_stuck_event_loop_stops_the_heartbeat_and_the_ecu_falls_back():
 async def test_the_bridge_fails_and_aborts_a_lap_beyond_3_m_the_ecu_does_not_report():
     """An ECU whose own deviation limit is off (here: the SimEcu's set to 100 m) keeps driving;
     the bridge sees |e_y| > 3 m in the telemetry, fails the lap and aborts it itself."""
-    from sim_ecu.lap import LapSetup
-
-    async with connected(sniff=True) as (client, car, sniffer):
-        car.ecu._setup = LapSetup(fail_e_y=100.0)  # the only knob: a misconfigured ECU
+    async with connected(sniff=True, setup=LapSetup(fail_e_y=100.0)) as (client, car, sniffer):
         await client.write_params(FAILING)
         result = await client.run_lap()
         await asyncio.sleep(0.05)
@@ -314,3 +311,4 @@ async def test_the_bridge_fails_and_aborts_a_lap_beyond_3_m_the_ecu_does_not_rep
     assert result.cost is None and result.max_abs_e_y > 3.0
     reasons = [m.data[3] for _, m in sniffer.ids(0x100) if (m.data[1] >> 4) == 3]
     assert reasons == [int(AbortReason.TOOL_SAFETY)]
+    assert car.ecu.state == LapState.ABORTED  # the ECU obeyed the bridge's abort
