@@ -10,13 +10,22 @@ import argparse
 import importlib
 import pkgutil
 import sys
+from typing import NoReturn
 
 from hil_bridge import commands
 from hil_bridge.errors import UserError
 
 
+class _ArgumentParser(argparse.ArgumentParser):
+    """argparse with one-line errors, the same form as the commands' own ``UserError``s
+    (``hil-tune lap: error: …``, exit status 2); the subcommand parsers inherit it."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = _ArgumentParser(
         prog="hil-tune",
         description="Two-stage multi-fidelity Bayesian tuning of a lateral vehicle controller over CAN.",
     )
@@ -31,7 +40,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
-    args = parser.parse_args(argv)
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # a usage error (already printed) or --help
+        return int(exc.code or 0)
     try:
         return int(args.func(args) or 0)
     except UserError as exc:

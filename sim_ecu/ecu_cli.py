@@ -12,39 +12,14 @@ import signal
 import sys
 import threading
 
+from sim_ecu.argtypes import int_at_least, non_negative_float, positive_float
+
 DESCRIPTION = (
     "Run the simulated controller ECU on a CAN bus: it accepts parameter sets, drives laps of "
     "the chosen scenario on command and streams e_y, e_psi, delta telemetry (hil_tuner.dbc). "
     "Stop it with Ctrl-C or SIGTERM."
 )
 DEFAULT_SCENARIO = "test-vehicle"
-
-
-def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value >= 0.0 or value == float("inf"):
-        raise argparse.ArgumentTypeError(f"must be a finite number >= 0, got {text!r}")
-    return value
-
-
-def _positive(text: str) -> float:
-    value = _non_negative(text)
-    if value == 0.0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
-    return value
-
-
-def _bitrate(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer bit/s, got {text!r}") from None
-    if value <= 0:
-        raise argparse.ArgumentTypeError(f"must be > 0, got {text!r}")
-    return value
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -57,12 +32,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--scenario", default=DEFAULT_SCENARIO,
                    help=f"plant the ECU drives (default {DEFAULT_SCENARIO}; "
                    f"one of {', '.join(SCENARIO_NAMES).replace('%', '%%')})")
-    p.add_argument("--time-scale", type=_non_negative, default=1.0, metavar="X",
+    p.add_argument("--time-scale", type=non_negative_float, default=1.0, metavar="X",
                    help="lap speed: 1 = real time (default), >1 faster, 0 = as fast as possible")
-    p.add_argument("--heartbeat-timeout", type=_positive, default=0.2, metavar="S",
+    p.add_argument("--heartbeat-timeout", type=positive_float, default=0.2, metavar="S",
                    help="seconds without a tool heartbeat before the ECU aborts the lap and "
                    "falls back to its safe set (default 0.2)")
-    p.add_argument("--bitrate", type=_bitrate, default=None,
+    p.add_argument("--bitrate", type=int_at_least(1), default=None,
                    help="bus bit rate in bit/s, for interfaces that set it (default: leave as is)")
 
 

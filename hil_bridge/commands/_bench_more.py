@@ -9,6 +9,7 @@ from pathlib import Path
 
 from hil_bridge.commands.bench import RESULTS, write_result
 from hil_bridge.errors import UserError
+from sim_ecu.argtypes import int_at_least
 
 FIG6 = ("study1", "study2", "study3")
 FIG7 = ("D+1%", "D+5%", "D+10%")
@@ -16,7 +17,8 @@ FIG7 = ("D+1%", "D+5%", "D+10%")
 
 def register(bsub, common) -> None:
     lat = bsub.add_parser("latency", help="proposal latency: SFGP/AR1/NARGP vs plain BoTorch")
-    lat.add_argument("--repeats", type=int, default=10)
+    lat.add_argument("--repeats", type=int_at_least(1), default=10,
+                     help="proposals timed per setting (default 10)")
     common(lat, "latency.json", run_latency)
 
     reg = bsub.add_parser(
@@ -27,9 +29,9 @@ def register(bsub, common) -> None:
                      help="LF from D+1%%, D+5%%, D+10%%, AR1GP-BO vs SFGP-BO → regret_d.json")
     reg.add_argument("--studies", help="comma-separated LF scenarios (default: study1-3)")
     reg.add_argument("--methods", default="ar1,nargp,sfgp")
-    reg.add_argument("--trials", type=int, default=10)
-    reg.add_argument("--n-init", type=int, default=2, help="random initial HF points per trial")
-    reg.add_argument("--n-hf", type=int, default=20, help="HF evaluations per trial")
+    reg.add_argument("--trials", type=int_at_least(1), default=10, help="trials per method (default 10)")
+    reg.add_argument("--n-init", type=int_at_least(1), default=2, help="random initial HF points per trial")
+    reg.add_argument("--n-hf", type=int_at_least(1), default=20, help="HF evaluations per trial")
     reg.add_argument("--seed", type=int, default=0)
     reg.add_argument("--replot", action="store_true",
                      help="only redraw the PNGs from an existing --out JSON")

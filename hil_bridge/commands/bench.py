@@ -9,6 +9,7 @@ from pathlib import Path
 
 from hil_bridge.cliargs import print_json
 from hil_bridge.errors import UserError
+from sim_ecu.argtypes import int_at_least
 
 RESULTS = Path("bench/results")
 
@@ -21,13 +22,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     bsub = p.add_subparsers(dest="bench", metavar="BENCH", required=True)
 
     s = bsub.add_parser("sim-speed", help="single-lap real-time factor and batch ms per lap")
-    s.add_argument("--batch", type=int, default=1024)
-    s.add_argument("--repeats", type=int, default=5)
+    s.add_argument("--batch", type=int_at_least(1), default=1024,
+                   help="θ in the batch measurement (default 1024)")
+    s.add_argument("--repeats", type=int_at_least(1), default=5,
+                   help="batch repeats; single laps run 3× as often (default 5); medians")
     _common(s, "sim_speed.json", run_sim_speed)
 
     o = bsub.add_parser("optima", help="dense-search global optimum J* per scenario")
     o.add_argument("--scenarios", default=",".join(PAPER_SCENARIOS + ("test-vehicle",)))
-    o.add_argument("--log2-n", type=int, default=16, help="Sobol points = 2^N (default 16)")
+    o.add_argument("--log2-n", type=int_at_least(1), default=16, help="Sobol points = 2^N (default 16)")
     o.add_argument("--missing-only", action="store_true",
                    help="keep the scenarios already in --out, compute only the others")
     _common(o, "optima.json", run_optima)

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import math
 from pathlib import Path
 
 from hil_bridge.errors import UserError
+from sim_ecu.argtypes import non_negative_float
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -23,7 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="session file (default ./session.db; created if missing)")
     p.add_argument("--interface", help="python-can interface of a real bus (e.g. socketcan)")
     p.add_argument("--channel", help="channel of that bus (e.g. can0)")
-    p.add_argument("--time-scale", type=float, default=1.0, metavar="X",
+    p.add_argument("--time-scale", type=non_negative_float, default=1.0, metavar="X",
                    help="embedded car only: lap speed-up (1 = real time, 0 = as fast as possible)")
     p.add_argument("--scenario", default="test-vehicle",
                    help="embedded car only: the simulated car (default test-vehicle)")
@@ -37,8 +37,6 @@ def check_args(args: argparse.Namespace) -> Path:
     if (args.interface is None) != (args.channel is None):
         raise UserError("--interface and --channel go together (or give neither for the "
                         "embedded simulated car)")
-    if not (math.isfinite(args.time_scale) and args.time_scale >= 0):
-        raise UserError(f"--time-scale must be a number >= 0, got {args.time_scale}")
     check_scenario(args.scenario)
     path = Path(args.session)
     if path.exists() and not path.is_file():

@@ -25,6 +25,7 @@ from hil_bridge.cliargs import (
     writable_path,
 )
 from hil_bridge.errors import UserError
+from sim_ecu.argtypes import int_at_least, non_negative_float, positive_float
 
 DEFAULT_FAILURE_COST = 1.0  # J of a failed lap on the car (DESIGN: 1.0 on the car)
 
@@ -42,19 +43,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     add_theta_arg(p)
     p.add_argument("--interface", help="python-can interface of a real bus (e.g. socketcan)")
     p.add_argument("--channel", help="channel of that bus (e.g. can0, vcan0)")
-    p.add_argument("--bitrate", type=int, default=None, help="bit rate, if the interface needs it")
+    p.add_argument("--bitrate", type=int_at_least(1), default=None, help="bit rate, if the interface needs it")
     p.add_argument("--scenario", default=None,
                    help="embedded car only: the simulated plant (default test-vehicle)")
-    p.add_argument("--time-scale", type=float, default=None,
+    p.add_argument("--time-scale", type=non_negative_float, default=None,
                    help="embedded car only: 1 = real time, 0 = as fast as possible (default 0)")
     p.add_argument("--log", metavar="F.mcap", help="write every frame and event to an MCAP log")
     p.add_argument("--envelope", metavar="SPEC",
                    help="narrower safe envelope, physical units: k_p=0:0.05,t_d=0.01:0.2 or JSON")
-    p.add_argument("--timeout", type=float, default=120.0,
+    p.add_argument("--timeout", type=positive_float, default=120.0,
                    help="give up (and abort) if the lap has not ended after this many s")
-    p.add_argument("--max-lost", type=int, default=0,
+    p.add_argument("--max-lost", type=int_at_least(0), default=0,
                    help="telemetry samples a lap may lose and still be scored (default 0)")
-    p.add_argument("--failure-cost", type=float, default=DEFAULT_FAILURE_COST,
+    p.add_argument("--failure-cost", type=non_negative_float, default=DEFAULT_FAILURE_COST,
                    help=f"cost reported for a failed lap (default {DEFAULT_FAILURE_COST})")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=run)
@@ -66,12 +67,6 @@ def _check_args(args: argparse.Namespace) -> None:
     if args.interface is not None and (args.scenario or args.time_scale is not None):
         raise UserError("--scenario and --time-scale apply only to the embedded simulated car "
                         "(no --interface); the ECU on a real bus decides its own pace")
-    if args.time_scale is not None and not args.time_scale >= 0:
-        raise UserError("--time-scale must be >= 0")
-    if not args.timeout > 0:
-        raise UserError("--timeout must be > 0")
-    if args.max_lost < 0:
-        raise UserError("--max-lost must be >= 0")
 
 
 def run(args: argparse.Namespace) -> int:

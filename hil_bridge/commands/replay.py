@@ -7,6 +7,7 @@ import sys
 
 from hil_bridge.cliargs import parse_weights_arg, print_json
 from hil_bridge.errors import UserError
+from sim_ecu.argtypes import int_at_least
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -18,7 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("log", metavar="LOG", help="a .mcap log of ours, or a python-can .blf/.asc/.log")
     p.add_argument("--weights", help="cost weights w1,w2,w3 (default 1,3,0.03)")
-    p.add_argument("--max-lost", type=int, default=0, help="lost samples before a lap is invalid")
+    p.add_argument("--max-lost", type=int_at_least(0), default=0, help="lost samples before a lap is invalid")
     p.add_argument("--session", metavar="F.db", help="import the laps into this session")
     p.add_argument("--json", action="store_true", help='print {"laps": [...]} as JSON')
     p.set_defaults(func=run)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 
 from hil_bridge.cliargs import check_scenario, print_json, writable_path
-from hil_bridge.errors import UserError
+from sim_ecu.argtypes import int_at_least, non_negative_float
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -17,11 +17,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--scenario", default="nominal", help="simulated plant (default: nominal)")
     p.add_argument("--out", required=True, metavar="LF.json", help="LF data set file to write")
-    p.add_argument("--init", type=int, default=8, help="initial Sobol points (default 8)")
-    p.add_argument("--ipv", type=int, default=40, help="IPV runs (default 40)")
-    p.add_argument("--ei", type=int, default=40, help="EI runs (default 40)")
+    p.add_argument("--init", type=int_at_least(2), default=8, help="initial Sobol points (default 8)")
+    p.add_argument("--ipv", type=int_at_least(0), default=40, help="IPV runs (default 40)")
+    p.add_argument("--ei", type=int_at_least(0), default=40, help="EI runs (default 40)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--failure-cost", type=float, default=0.5)
+    p.add_argument("--failure-cost", type=non_negative_float, default=0.5,
+                   help="J of a failed run (default 0.5)")
     p.add_argument("--json", action="store_true", help="print a summary as JSON")
     p.set_defaults(func=run)
 
@@ -33,8 +34,6 @@ def run(args: argparse.Namespace) -> int:
 
     scenario = check_scenario(args.scenario)
     out = writable_path(args.out, "--out")
-    if min(args.ipv, args.ei) < 0 or args.init < 2:
-        raise UserError("--init must be ≥ 2 and --ipv/--ei ≥ 0")
     bar = ProgressLine(args.init + args.ipv + args.ei, f"stage1 {scenario}")
     best = [float("inf")]
 

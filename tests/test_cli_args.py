@@ -1,0 +1,46 @@
+"""Bad numbers on any command line end in one readable line and exit status 2, never a traceback."""
+
+import pytest
+
+from hil_bridge.cli import main
+
+THETA = "0.5,0.5,0.5,0.5,0.5,0.5"
+
+
+@pytest.mark.parametrize(
+    "argv, fragment",
+    [
+        (["bench", "sim-speed", "--batch", "0"], "argument --batch: must be >= 1"),
+        (["bench", "sim-speed", "--repeats", "x"], "argument --repeats: expected an integer"),
+        (["bench", "latency", "--repeats", "0"], "argument --repeats: must be >= 1"),
+        (["bench", "regret", "--trials", "0"], "argument --trials: must be >= 1"),
+        (["bench", "regret", "--n-hf", "-2"], "argument --n-hf: must be >= 1"),
+        (["bench", "optima", "--log2-n", "0"], "argument --log2-n: must be >= 1"),
+        (["sim", "--theta", THETA, "--failure-cost", "nan"], "argument --failure-cost"),
+        (["sim", "--theta", THETA, "--failure-cost", "-1"], "argument --failure-cost"),
+        (["stage1", "--out", "x.json", "--init", "1"], "argument --init: must be >= 2"),
+        (["stage1", "--out", "x.json", "--ei", "-1"], "argument --ei: must be >= 0"),
+        (["demo", "--ipv", "-1"], "argument --ipv: must be >= 0"),
+        (["demo", "--laps", "0"], "argument --laps: must be >= 1"),
+        (["demo", "--time-scale", "inf"], "argument --time-scale"),
+        (["lap", "--theta", THETA, "--timeout", "0"], "argument --timeout: must be > 0"),
+        (["lap", "--theta", THETA, "--max-lost", "-1"], "argument --max-lost: must be >= 0"),
+        (["lap", "--theta", THETA, "--failure-cost", "inf"], "argument --failure-cost"),
+        (["replay", "x.mcap", "--max-lost", "-1"], "argument --max-lost: must be >= 0"),
+        (["console", "--time-scale", "-2"], "argument --time-scale"),
+        (["sim-ecu", "--interface", "virtual", "--channel", "c", "--heartbeat-timeout", "0"],
+         "argument --heartbeat-timeout: must be > 0"),
+        (["nosuch"], "invalid choice: 'nosuch'"),
+    ],
+)
+def test_bad_numbers_exit_2_with_one_line(capsys, argv, fragment):
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert fragment in err, err
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert err.startswith("hil-tune")
+
+
+def test_help_still_exits_0(capsys):
+    assert main(["bench", "sim-speed", "--help"]) == 0
+    assert "--batch" in capsys.readouterr().out
