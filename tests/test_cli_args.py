@@ -31,6 +31,7 @@ THETA = "0.5,0.5,0.5,0.5,0.5,0.5"
         (["sim-ecu", "--interface", "virtual", "--channel", "c", "--heartbeat-timeout", "0"],
          "argument --heartbeat-timeout: must be > 0"),
         (["nosuch"], "invalid choice: 'nosuch'"),
+        (["bench", "regret", "--studies", "study1,mars"], "unknown scenario 'mars'"),
     ],
 )
 def test_bad_numbers_exit_2_with_one_line(capsys, argv, fragment):

@@ -83,6 +83,9 @@ def lf_dataset(scenario: str, seed: int):
 
 def nominal_optimum() -> float:
     path = RESULTS / "optima.json"
+    if not path.is_file():
+        raise UserError(f"no {path} under {Path.cwd()}: run the benchmarks from the repository "
+                        "root, or `hil-tune bench optima` first")
     try:
         return float(json.loads(path.read_text())["nominal"]["cost"])
     except (OSError, KeyError, ValueError):
@@ -93,7 +96,10 @@ def run_regret(args: argparse.Namespace) -> int:
     from hil_bridge.objectives import sim_cost
     from tuner.bench.regret import LABELS, METHODS, regret_study, summarise
 
-    studies = args.studies.split(",") if args.studies else list(FIG7 if args.fig7 else FIG6)
+    from hil_bridge.cliargs import check_scenario
+
+    studies = ([check_scenario(s.strip()) for s in args.studies.split(",")] if args.studies
+               else list(FIG7 if args.fig7 else FIG6))
     methods = ["ar1", "sfgp"] if args.fig7 and args.methods == "ar1,nargp,sfgp" else \
         [m.strip() for m in args.methods.split(",")]
     if any(m not in METHODS for m in methods):
