@@ -1,4 +1,4 @@
-"""`hil-tune sim` and the CLI's handling of user mistakes."""
+"""`hil-tune sim` and `hil-tune stage1`, and the CLI's handling of user mistakes."""
 
 import json
 import subprocess
@@ -10,6 +10,7 @@ import pytest
 from hil_bridge.cli import main
 from sim_ecu.lap import simulate_laps
 from sim_ecu.scenarios import get_scenario
+from tuner.stage1 import LFDataset
 
 MANUAL = "0.49,0.42,0.82,0.73,0.32,0.28"
 
@@ -58,3 +59,15 @@ def test_console_script_runs_and_helps():
     out = subprocess.run([sys.executable, "-m", "hil_bridge.cli", "sim", "--help"],
                          capture_output=True, text=True, check=True).stdout
     assert "--theta" in out and "k_psi" in out
+
+
+def test_stage1_command_scores_with_its_weights_and_records_them(tmp_path, capsys):
+    out = tmp_path / "lf.json"
+    w = (1.0, 2.0, 0.05)
+    argv = ["stage1", "--scenario", "nominal", "--init", "3", "--ipv", "0", "--ei", "1",
+            "--weights", "1,2,0.05", "--out", str(out)]
+    assert main(argv) == 0
+    lf = LFDataset.load(out)
+    assert len(lf) == 4 and lf.weights == w
+    again = simulate_laps(lf.theta, weights=w)
+    np.testing.assert_allclose(lf.cost, again.cost, rtol=1e-12)

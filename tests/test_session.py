@@ -366,6 +366,11 @@ def test_lf_data_must_exist_and_fit_the_session(tmp_path, proposer):
         lf.scenario, lf.theta = "study1", lf.theta[:, :5]
         with pytest.raises(SessionError, match=r"\[n, 6\]"):
             s.set_lf_data(lf)
+        lf = make_lf()
+        lf.scenario, lf.weights = "study1", (1.0, 3.0, 0.1)
+        with pytest.raises(SessionError, match="weights"):
+            s.set_lf_data(lf)  # J would mean different things in the two fidelities
+        assert s.lf_summary() is None
 
 
 # ------------------------------------------------------------------ crash and resume

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import torch
 
+from tuner.objective import DEFAULT_WEIGHTS
 from tuner.stage1 import LFDataset, LFDatasetError, run_stage1
 
 torch.set_num_threads(1)
@@ -104,6 +105,18 @@ def test_dataset_round_trips_through_json(dataset: LFDataset, tmp_path) -> None:
     np.testing.assert_array_equal(loaded.terms["e_y_rms"], dataset.terms["e_y_rms"])  # NaN kept
     assert loaded.acquisition == dataset.acquisition
     assert (loaded.scenario, loaded.seed, loaded.versions) == ("nominal", 3, dataset.versions)
+    assert loaded.weights == dataset.weights == DEFAULT_WEIGHTS
+
+
+def test_weights_are_recorded_and_a_file_without_them_means_the_defaults(tmp_path) -> None:
+    lf = run_stage1(bowl_objective, d=2, n_init=2, n_ipv=0, n_ei=1, weights=(1.0, 2.0, 0.5))
+    path = tmp_path / "lf.json"
+    lf.save(path)
+    assert LFDataset.load(path).weights == (1.0, 2.0, 0.5)
+    raw = lf.to_json()
+    del raw["weights"]  # files written before the field: all made with the default weights
+    path.write_text(json.dumps(raw))
+    assert LFDataset.load(path).weights == DEFAULT_WEIGHTS
     assert "NaN" not in path.read_text()  # strict JSON: failed-lap terms are null
 
 
@@ -122,6 +135,8 @@ def _corrupt(raw: dict, change) -> dict:
         (lambda r: r["acquisition"].pop(), "one entry per run"),
         (lambda r: r["acquisition"].__setitem__(0, "random"), "acquisition entries"),
         (lambda r: r.update(theta="abc"), "wrong type"),
+        (lambda r: r.update(weights=[1, 3]), "three finite numbers"),
+        (lambda r: r.update(weights=[1, "x", 3]), "three numbers"),
     ],
 )
 def test_loading_a_malformed_dataset_names_the_problem(dataset, tmp_path, change, message) -> None:

@@ -45,6 +45,7 @@ from typing import Any, Self
 import numpy as np
 
 from tuner import store
+from tuner.objective import DEFAULT_WEIGHTS
 from tuner.proposal import Proposal
 from tuner.session_records import (
     MANUAL_THETA,
@@ -261,10 +262,17 @@ class Session:
             raise SessionError(
                 f"LF data set is for scenario {lf.scenario!r}, the session for {self.config.scenario!r}"
             )
+        lf_weights = tuple(float(w) for w in getattr(lf, "weights", None) or DEFAULT_WEIGHTS)
+        if lf_weights != tuple(float(w) for w in self.config.weights):
+            raise SessionError(
+                f"LF data set was scored with weights {lf_weights}, the session uses "
+                f"{tuple(self.config.weights)}: J must mean the same in both fidelities"
+            )
         lf_meta = {
             "n": n,
             "scenario": getattr(lf, "scenario", None),
             "seed": getattr(lf, "seed", None),
+            "weights": list(lf_weights),
             "versions": dict(getattr(lf, "versions", None) or {}),
             "set_at": now_iso(),
         }
@@ -305,7 +313,7 @@ class Session:
         done = [r for r in rows if r["completed"]]
         best = min(done or rows, key=lambda r: r["cost"])
         return {
-            **{k: meta.get(k) for k in ("scenario", "seed", "versions", "set_at")},
+            **{k: meta.get(k) for k in ("scenario", "seed", "weights", "versions", "set_at")},
             "n": len(rows),
             "n_failed": len(rows) - len(done),
             "best_cost": best["cost"],
@@ -331,6 +339,7 @@ class Session:
             seed=meta.get("seed"),
             acquisition=[p["acquisition"] for p in points if p["acquisition"] is not None],
             versions=meta.get("versions") or {},
+            weights=tuple(meta.get("weights") or self.config.weights),
         )
 
     def lf_points(self) -> list[dict[str, Any]]:

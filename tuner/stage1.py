@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from tuner.objective import DEFAULT_WEIGHTS
+
 FORMAT = "hil-tuner.lf-dataset"
 FORMAT_VERSION = 1
 ROW_KINDS = ("init", "ipv", "ei")
@@ -48,6 +50,8 @@ class LFDataset:
     seed: int | None = None
     acquisition: list[str] = field(default_factory=list)  # per row: "init" | "ipv" | "ei"
     versions: dict[str, str] = field(default_factory=dict)
+    #: the J weights the costs were computed with (files older than this field: the defaults)
+    weights: tuple[float, float, float] = DEFAULT_WEIGHTS
 
     def __len__(self) -> int:
         return int(self.theta.shape[0])
@@ -63,6 +67,7 @@ class LFDataset:
             "format_version": FORMAT_VERSION,
             "scenario": self.scenario,
             "seed": self.seed,
+            "weights": list(self.weights),
             "versions": self.versions,
             "theta": self.theta.tolist(),
             "cost": self.cost.tolist(),
@@ -126,6 +131,12 @@ class LFDataset:
         if any(v.shape != (n,) for v in terms.values()):
             raise bad("every term must have one value per run")
         seed = raw.get("seed")
+        try:
+            weights = tuple(float(w) for w in raw.get("weights", DEFAULT_WEIGHTS))
+        except (TypeError, ValueError):
+            raise bad("weights must be three numbers") from None
+        if len(weights) != 3 or not all(math.isfinite(w) and w >= 0 for w in weights):
+            raise bad("weights must be three finite numbers >= 0")
         return cls(
             theta=theta,
             cost=cost,
@@ -135,6 +146,7 @@ class LFDataset:
             seed=None if seed is None else int(seed),
             acquisition=acquisition,
             versions={str(k): str(v) for k, v in raw.get("versions", {}).items()},
+            weights=weights,  # type: ignore[arg-type]
         )
 
 
@@ -187,12 +199,16 @@ def run_stage1(
     seed: int = 0,
     progress: Progress | None = None,
     scenario: str | None = None,
+    weights: tuple[float, float, float] = DEFAULT_WEIGHTS,
     improvement: str = "logei",
 ) -> LFDataset:
     """Run stage 1 against ``objective(theta[n, d]) -> {"cost", "completed", ...}``.
 
     Keys beyond cost/completed (e.g. e_y_rms, e_psi_rms, ddelta_rms) are kept per run in
     ``terms`` (numeric ones only). ``progress(i, n_total, record)`` is called after each run.
+    ``scenario`` and ``weights`` (those the objective scores J with) are recorded with the set: a
+    session takes it only for the same scenario and weights, so that J means the same in both
+    fidelities.
     """
     from scipy.stats import qmc
 
@@ -246,7 +262,8 @@ def run_stage1(
         theta = theta.reshape(1, d)
         record(theta, _evaluate(objective, theta), kind)
 
-    return _dataset(np.asarray(thetas), rows, scenario=scenario, seed=seed)
+    return _dataset(np.asarray(thetas), rows, scenario=scenario, seed=seed,
+                    weights=tuple(float(w) for w in weights))
 
 
 def _dataset(theta: np.ndarray, rows: list[dict[str, Any]], **meta: Any) -> LFDataset:

@@ -93,10 +93,9 @@ def nominal_optimum() -> float:
 
 
 def run_regret(args: argparse.Namespace) -> int:
+    from hil_bridge.cliargs import check_scenario
     from hil_bridge.objectives import sim_cost
     from tuner.bench.regret import LABELS, METHODS, regret_study, summarise
-
-    from hil_bridge.cliargs import check_scenario
 
     studies = ([check_scenario(s.strip()) for s in args.studies.split(",")] if args.studies
                else list(FIG7 if args.fig7 else FIG6))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from hil_bridge.cliargs import check_scenario, print_json, writable_path
+from hil_bridge.cliargs import check_scenario, parse_weights_arg, print_json, writable_path
 from sim_ecu.argtypes import int_at_least, non_negative_float
 
 
@@ -23,6 +23,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--failure-cost", type=non_negative_float, default=0.5,
                    help="J of a failed run (default 0.5)")
+    p.add_argument("--weights", help="cost weights w1,w2,w3 (default 1,3,0.03); a session takes "
+                   "the set only if its weights are the same")
     p.add_argument("--json", action="store_true", help="print a summary as JSON")
     p.set_defaults(func=run)
 
@@ -30,6 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from hil_bridge.objectives import sim_objective
     from hil_bridge.progress import ProgressLine
+    from tuner.objective import DEFAULT_WEIGHTS
     from tuner.stage1 import run_stage1
 
     scenario = check_scenario(args.scenario)
@@ -41,8 +44,10 @@ def run(args: argparse.Namespace) -> int:
         best[0] = min(best[0], float(rec.get("cost", float("inf"))))
         bar.update(i, f"best J {best[0]:.4f}")
 
-    lf = run_stage1(sim_objective(scenario, args.failure_cost), n_init=args.init, n_ipv=args.ipv,
-                    n_ei=args.ei, seed=args.seed, scenario=scenario, progress=progress)
+    weights = parse_weights_arg(args.weights) or DEFAULT_WEIGHTS
+    lf = run_stage1(sim_objective(scenario, args.failure_cost, weights), n_init=args.init,
+                    n_ipv=args.ipv, n_ei=args.ei, seed=args.seed, scenario=scenario,
+                    weights=weights, progress=progress)
     lf.save(out)
     theta, cost = lf.best()
     summary = {"out": str(out), "scenario": scenario, "n": len(lf), "seed": args.seed,

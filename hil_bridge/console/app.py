@@ -529,8 +529,10 @@ class ConsoleApp(App):
         progress: Callable[[int, int, dict], None] = lambda i, n, rec: self.call_from_thread(
             screen.progress, i, n, float(rec["cost"]))
         try:
-            lf = run_stage1(sim_objective(scenario), n_init=self.stage1_init, n_ipv=n_ipv,
-                            n_ei=n_ei, seed=seed, progress=progress, scenario=scenario)
+            weights = self.session.config.weights  # J must mean the same in both fidelities
+            lf = run_stage1(sim_objective(scenario, weights=weights), n_init=self.stage1_init,
+                            n_ipv=n_ipv, n_ei=n_ei, seed=seed, progress=progress,
+                            scenario=scenario, weights=weights)
         except (ValueError, RuntimeError) as exc:  # shown; the operator may retry or load a file
             self.call_from_thread(screen.set_status, f"stage 1 failed: {exc}", True)
             self.call_from_thread(screen.set_busy, False)

@@ -71,8 +71,9 @@ def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
 class SessionSetupScreen(Screen[dict]):
     """A new session file: stage-1 scenario, safe envelope, weights, failure cost, manual θ.
 
-    Dismisses with the ``SessionConfig`` keyword arguments; the app validates them (the
-    session's own checks) and shows any error here.
+    Dismisses with the ``SessionConfig`` keyword arguments once they pass the session's own
+    checks and name a known scenario; an error is shown here and the form keeps what was typed.
+    The app shows any error of creating the file here too.
     """
 
     BINDINGS: ClassVar[list[Binding]] = [Binding("ctrl+s", "create", "create session")]
@@ -112,6 +113,8 @@ class SessionSetupScreen(Screen[dict]):
     @on(Button.Pressed, "#create")
     def action_create(self) -> None:
         from hil_bridge.envelope import Envelope, EnvelopeSpecError
+        from sim_ecu.scenarios import get_scenario
+        from tuner.session_records import SessionConfig
 
         try:
             envelope_text = self._value("envelope")
@@ -128,6 +131,8 @@ class SessionSetupScreen(Screen[dict]):
                 "failure_cost": failure_cost,
                 "manual_theta": _floats(self._value("manual_theta"), 6, "manual θ"),
             }
+            get_scenario(config["scenario"])  # stage 1 simulates it: an unknown name is an error
+            SessionConfig(**config)  # the session's checks (SessionError is a ValueError)
         except (ValueError, EnvelopeSpecError) as exc:
             self.show_error(str(exc))
             return
