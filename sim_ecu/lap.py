@@ -10,9 +10,9 @@ floats, :data:`~sim_ecu.xp.SCALAR`, ~10× faster at n = 1 and what the ECU steps
 - A lap ends *completed* when the matched arc length reaches one lap length, or *failed* as soon as
   the measured |e_y| exceeds ``fail_e_y`` (3 m) or the lap takes longer than ``max_time_factor``
   × the planned lap time. A failed lap costs ``failure_cost`` (0.5 in the simulation studies).
-- J comes from :func:`tuner.objective.cost_rows` (the batch form of ``cost_terms``) over the samples of the lap (k = 0 … N−1, taken
-  at the start of each controller period), from the *measured* e_y, e_ψ (what the ECU streams) and
-  the commanded δ.
+- J comes from :func:`tuner.objective.cost_rows` (the batch form of ``cost_terms``) over the
+  samples of the lap (k = 0 … N−1, taken at the start of each controller period), from the
+  *measured* e_y, e_ψ (what the ECU streams) and the commanded δ.
 """
 
 from __future__ import annotations
@@ -136,7 +136,8 @@ class ClosedLoop:
         self._actuator = effects.actuator_lag > 0.0 or effects.actuator_rate is not None
         self.k = 0
         # flying start on the path at the planned speed
-        x0, y0, psi0, kappa0, v0 = (float(self.ref.columns[k][0]) for k in ("x", "y", "psi", "kappa", "v"))
+        start = {k: float(v[0]) for k, v in self.ref.columns.items()}
+        x0, y0, psi0, kappa0, v0 = (start[k] for k in ("x", "y", "psi", "kappa", "v"))
         one = 1.0 if self.scalar else np.ones(self.n)
         self.px, self.py, self.psi = x0 * one, y0 * one, psi0 * one
         self.vx, self.vy, self.w = v0 * one, 0.0 * one, v0 * kappa0 * one

@@ -37,8 +37,8 @@ class _Layout:
 class ReferenceTable:
     """Waypoints (x, y, ψ, κ, v, a) with one wrap-around sample appended.
 
-    Held in two layouts, one per namespace: numpy arrays [6, n+1] for batches (a fancy
-    index takes all six columns for every car at once) and a list of 6-tuples for the scalar path
+    Held in two layouts, one per namespace: numpy arrays [6, n+1] for batches (one ``np.take``
+    gathers all six columns for every car at once) and a list of 6-tuples for the scalar path
     (tuple indexing is what Python floats do fastest). Each comes with its forward differences,
     so an interpolation is one multiply-add per column.
     """
