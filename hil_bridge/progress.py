@@ -7,8 +7,11 @@ import time
 
 
 class ProgressLine:
-    def __init__(self, total: int, label: str, stream=sys.stderr) -> None:
-        self.total, self.label, self.stream = total, label, stream
+    def __init__(self, total: int, label: str, stream=None) -> None:
+        # sys.stderr looked up now, not bound at import: it may have been replaced since
+        # (pytest's capture does that per test, and closes the old one)
+        self.stream = stream = sys.stderr if stream is None else stream
+        self.total, self.label = total, label
         self.t0 = time.monotonic()
         self.tty = getattr(stream, "isatty", lambda: False)()
         self._last = -1.0

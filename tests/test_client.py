@@ -65,10 +65,18 @@ class Sniffer:
         self.bus.shutdown()
 
 
+#: The ECU's heartbeat timeout in tests that are not about the heartbeat: on a loaded CI machine a
+#: lap test was seen ABORTED, as a process stalled past the real 0.2 s loses its heartbeat and
+#: the ECU rightly aborts (HEARTBEAT_LOST) — which is not what those tests check.
+RELAXED_HEARTBEAT_S = 1.0
+
+
 @asynccontextmanager
 async def connected(faults: FaultInjection = NO_FAULTS, *, time_scale: float = 0.0,
-                    sniff: bool = False, setup: LapSetup = LapSetup(), **client_kwargs):
-    with embedded_car("test-vehicle", time_scale, faults=faults, setup=setup) as car:
+                    sniff: bool = False, setup: LapSetup = LapSetup(),
+                    heartbeat_timeout: float = RELAXED_HEARTBEAT_S, **client_kwargs):
+    with embedded_car("test-vehicle", time_scale, faults=faults, setup=setup,
+                      heartbeat_timeout=heartbeat_timeout) as car:
         sniffer = Sniffer(car.channel) if sniff else None
         client = EcuClient(car.bus, **client_kwargs)
         await client.start()
@@ -289,7 +297,7 @@ def test_importing_the_client_does_not_import_torch():
 
 
 async def test_a_stuck_event_loop_stops_the_heartbeat_and_the_ecu_falls_back():
-    async with connected() as (client, car, _):
+    async with connected(heartbeat_timeout=0.2) as (client, car, _):  # the ECU's default
         await client.write_params(GOOD)
         time.sleep(1.4)  # noqa: ASYNC251 - the application blocks its own loop on purpose
         await asyncio.sleep(0.3)  # loop back: heartbeats resume, the ECU reports the fallback

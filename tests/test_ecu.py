@@ -166,6 +166,9 @@ def rig(channel: str) -> Iterator[Callable[..., tuple[SimEcu, Tool]]]:
     def _make(**kwargs) -> tuple[SimEcu, Tool]:
         kwargs.setdefault("scenario", "nominal")
         kwargs.setdefault("time_scale", 0.0)
+        # a shared machine can stall the process past the real 0.2 s, and the ECU then rightly
+        # aborts (HEARTBEAT_LOST); only the heartbeat test asks for the real timeout
+        kwargs.setdefault("heartbeat_timeout", 1.0)
         tool = Tool(channel)
         ecu_bus = can.Bus(interface="virtual", channel=channel)
         ecu = SimEcu(ecu_bus, **kwargs).start()
@@ -331,7 +334,7 @@ def test_arm_needs_the_confirmed_set_and_start_needs_armed(rig):
 def test_completed_lap_streams_every_sample_and_bridge_j_matches_the_simulation(rig, scenario):
     _ecu, tool = rig(scenario=scenario)
     start, end, status = tool.run_lap(GOOD_THETA)
-    assert status["state"] == LapState.COMPLETED and status["reason"] == LapReason.NONE
+    assert (status["state"], status["reason"]) == (LapState.COMPLETED, LapReason.NONE), status
     sc = get_scenario(scenario)
     theta_q = np.clip(to_normalised(np.array(quantise(physical(GOOD_THETA)))), 0.0, 1.0)
     sim = simulate_laps(theta_q[None, :], sc.params, effects=sc.effects)
@@ -386,7 +389,7 @@ def test_abort_mid_lap_stops_telemetry_at_once_and_echoes_the_reason(rig):
 
 
 def test_heartbeat_loss_aborts_applies_the_safe_set_and_reports_the_fault(rig):
-    ecu, tool = rig(time_scale=1.0)
+    ecu, tool = rig(time_scale=1.0, heartbeat_timeout=0.2)
     assert tool.write_set(physical(GOOD_THETA), 7)["status"] == AckStatus.ACCEPTED
     tool.wait_state(LapState.ARMED, tool.lap_cmd(LapCommand.ARM, 7))
     start = tool.lap_cmd(LapCommand.START)
