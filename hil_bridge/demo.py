@@ -21,9 +21,9 @@ from typing import Any
 import numpy as np
 
 from hil_bridge.errors import UserError
+from hil_bridge.objectives import LF_SCENARIO
 from hil_bridge.workflow import drive_trial, write_trial
 
-LF_SCENARIO = "nominal"
 CAR_SCENARIO = "test-vehicle"
 
 

@@ -12,6 +12,9 @@ from collections.abc import Callable
 import numpy as np
 
 SIM_FAILURE_COST = 0.5  # the simulation studies' failure cost (the car's is 1.0, per session)
+#: Stage 1's default plant: the nominal model, as in the paper (the car, or the emulated
+#: ``test-vehicle``, is the high fidelity; running stage 1 on it would leave no fidelity gap).
+LF_SCENARIO = "nominal"
 
 
 def sim_objective(scenario: str, failure_cost: float = SIM_FAILURE_COST,

@@ -95,8 +95,8 @@ async def test_setup_form_creates_the_session_file_and_moves_to_stage1(tmp_path:
     async with app.run_test(size=SIZE) as pilot:
         screen = await on_setup_screen(pilot, app)
         assert not path.exists()  # nothing is written before the operator creates the session
-        assert screen.query_one("#scenario", Input).value == "test-vehicle"  # the default
-        await type_into(pilot, screen, "scenario", "nominal")
+        assert screen.query_one("#scenario", Input).value == "nominal"  # stage 1: the model
+        await type_into(pilot, screen, "scenario", "study2")
         await type_into(pilot, screen, "envelope", "k_p=0:0.05,t_d=0.01:0.2")
         await type_into(pilot, screen, "weights", "2, 4,0.05")
         await type_into(pilot, screen, "failure_cost", "0.8")
@@ -104,14 +104,14 @@ async def test_setup_form_creates_the_session_file_and_moves_to_stage1(tmp_path:
         await pilot.click("#create")
         s1 = await on_stage1_screen(pilot, app)
         assert path.is_file()
-        assert "'nominal'" in text_of(s1.query_one(".title"))
+        assert "'study2'" in text_of(s1.query_one(".title"))
         assert app.session is not None and app.session.lf_summary() is None
         assert app.main is None  # stage 2 waits for the LF data set
 
     with Session.open(path, readonly=True) as s:
         cfg = s.config
         assert s.lf_points() == [] and s.trials() == []
-    assert cfg.scenario == "nominal"
+    assert cfg.scenario == "study2"
     assert cfg.weights == (2.0, 4.0, 0.05)
     assert cfg.failure_cost == 0.8
     assert cfg.manual_theta == (0.5, 0.4, 0.8, 0.7, 0.3, 0.25)
@@ -128,7 +128,7 @@ async def test_setup_defaults_with_ctrl_s_create_the_default_session(tmp_path: P
         await on_stage1_screen(pilot, app)
     with Session.open(path, readonly=True) as s:
         cfg = s.config
-    assert cfg.scenario == "test-vehicle"
+    assert cfg.scenario == "nominal"  # not the car: stage 1 is the simulation model
     assert cfg.envelope is None  # empty field: the controller's own table
     assert cfg.weights == tuple(DEFAULT_WEIGHTS)
     assert cfg.failure_cost == 1.0

@@ -48,6 +48,7 @@ from hil_bridge.console.widgets import (
     ProposalPanel,
     StatusBar,
 )
+from hil_bridge.objectives import LF_SCENARIO
 from hil_bridge.recorder import DT, Sample
 from tuner.objective import cost_terms
 from tuner.session import Session, SessionConfig, SessionError, Trial
@@ -156,7 +157,7 @@ class ConsoleApp(App):
         if self.session_path.exists():
             self._open_session()
         else:
-            self.push_screen(SessionSetupScreen(str(self.session_path), DEFAULT_SCENARIO),
+            self.push_screen(SessionSetupScreen(str(self.session_path), LF_SCENARIO),
                              self._create_session)
 
     def _open_session(self) -> None:
@@ -175,7 +176,7 @@ class ConsoleApp(App):
             config = SessionConfig(**values)
             self.session = Session.create(self.session_path, config, proposer=self._proposer)
         except SessionError as exc:
-            screen = SessionSetupScreen(str(self.session_path), DEFAULT_SCENARIO)
+            screen = SessionSetupScreen(str(self.session_path), LF_SCENARIO)
             self.push_screen(screen, self._create_session)
             message = str(exc)
             self.call_after_refresh(lambda: screen.show_error(message))
