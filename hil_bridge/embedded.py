@@ -16,11 +16,12 @@ import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
+from typing import Any
 
 import can
 
 from hil_bridge.errors import UserError
-from sim_ecu.ecu import SimEcu, SimEcuError
+from sim_ecu.ecu import HEARTBEAT_TIMEOUT_S, SimEcu, SimEcuError
 from sim_ecu.ecu import open_bus as _open_ecu_bus
 from sim_ecu.faults import NO_FAULTS, FaultInjection
 from sim_ecu.lap import LapSetup
@@ -42,7 +43,7 @@ def embedded_car(
     scenario: str = DEFAULT_SCENARIO,
     time_scale: float = 0.0,
     *,
-    heartbeat_timeout: float = 0.2,
+    heartbeat_timeout: float = HEARTBEAT_TIMEOUT_S,
     faults: FaultInjection = NO_FAULTS,
     setup: LapSetup = LapSetup(),
 ) -> Iterator[EmbeddedCar]:
@@ -71,16 +72,11 @@ def embedded_car(
 
 @contextmanager
 def open_embedded_bus(
-    scenario: str = DEFAULT_SCENARIO,
-    time_scale: float = 0.0,
-    *,
-    heartbeat_timeout: float = 0.2,
-    faults: FaultInjection = NO_FAULTS,
+    scenario: str = DEFAULT_SCENARIO, time_scale: float = 0.0, **car_options: Any
 ) -> Iterator[can.BusABC]:
-    """The embedded default: yields the client's bus with the simulated car running on it."""
-    with embedded_car(
-        scenario, time_scale, heartbeat_timeout=heartbeat_timeout, faults=faults
-    ) as car:
+    """The embedded default: yields the client's bus with the simulated car running on it
+    (``car_options`` as for :func:`embedded_car`)."""
+    with embedded_car(scenario, time_scale, **car_options) as car:
         yield car.bus
 
 

@@ -154,9 +154,10 @@ class LateralController:
     STATE = ("integ", "d_filt", "out", "e_prev", "delta_prev", "saturated")
     __slots__ = (*STATE, "g", "_xp", "_c", "_model", "_step")
 
-    def __init__(self, xp, gains: Gains, c: ControllerConfig, model: SteeringModel,
+    def __init__(self, xp, gains: Gains, c: ControllerConfig, nominal: VehicleParams,
                  kappa0: float, v0: float, like) -> None:
-        self._xp, self.g, self._c, self._model = xp, gains, c, model
+        self._xp, self.g, self._c = xp, gains, c
+        self._model = model = SteeringModel(nominal)
         self._step = c.delta_rate * c.dt
         zero = 0.0 * like
         self.integ = self.d_filt = self.out = self.e_prev = self.saturated = zero

@@ -75,6 +75,7 @@ SAFE_THETA: tuple[float, ...] = quantise(to_physical(np.array(SAFE_THETA_NORMALI
 STATUS_PERIOD_S = cycle_time_s("LAP_STATUS") or 0.1
 HEARTBEAT_PERIOD_S = cycle_time_s("HB_ECU") or 0.1
 FAULT_REPEAT_S = 1.0  # ECU_FAULT is repeated every second while active (DBC comment)
+HEARTBEAT_TIMEOUT_S = 0.2  # default: no HB_TOOL for longer aborts the lap (DBC comment on TOOL)
 SEND_TIMEOUT_S = 0.1  # a full transmit queue must not stall the ECU for longer
 MAX_WAIT_S = 0.05  # longest sleep in the loop: bounds the reaction time of stop()
 MAX_FRAMES_PER_TURN = 64  # a flooding tool cannot starve the lap
@@ -190,7 +191,7 @@ class SimEcu:
         *,
         scenario: str = "nominal",
         time_scale: float = 1.0,
-        heartbeat_timeout: float = 0.2,
+        heartbeat_timeout: float = HEARTBEAT_TIMEOUT_S,
         faults: FaultInjection = NO_FAULTS,
         setup: LapSetup = LapSetup(),
         interface: str | None = None,

@@ -28,7 +28,6 @@ from sim_ecu.controller import (
     ControllerConfig,
     LateralController,
     SpeedController,
-    SteeringModel,
     gains_from_theta,
     validate_theta,
 )
@@ -62,7 +61,6 @@ class LapSetup:
 
 
 _REF_CACHE: dict = {}
-_STEERING = SteeringModel(NOMINAL)  # every scenario is controlled with the nominal model
 
 
 def _plan(spec: TrackSpec, grip: float):
@@ -143,7 +141,8 @@ class ClosedLoop:
         self.vx, self.vy, self.w = v0 * one, 0.0 * one, v0 * kappa0 * one
         self.s = -v0 * c.dt * one  # so that the first match searches from s = 0
         gains = gains_from_theta(theta, c.dt, self.scalar)
-        self.lateral = LateralController(xp, gains, c, _STEERING, kappa0, v0, one)
+        # every scenario is controlled with the nominal model: the controller never knows the plant
+        self.lateral = LateralController(xp, gains, c, NOMINAL, kappa0, v0, one)
         self.speed = SpeedController(xp, c, NOMINAL, one)
         self.delta_act = self.lateral.delta_prev
 

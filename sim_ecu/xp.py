@@ -35,9 +35,6 @@ def _clip(a, lo, hi):
     return lo if a < lo else (hi if a > hi else a)  # noqa: FURB136
 
 
-_TWO_PI = 2.0 * math.pi
-
-
 def _tan_sin(x):
     """sin x = 2t / (1 + t²) with t = tan(x/2), within an ulp of ``np.sin`` (tested).
 
@@ -78,12 +75,9 @@ def _vec_floor_int(a):
 
 
 VEC = SimpleNamespace(
-    name="numpy",
     sin=VEC_TRIG[0],
     cos=VEC_TRIG[1],
     arctan=np.arctan,
-    arctan2=np.arctan2,
-    sqrt=np.sqrt,
     abs=np.abs,
     where=np.where,
     clip=np.clip,
@@ -91,16 +85,12 @@ VEC = SimpleNamespace(
     maximum=np.maximum,
     floor=np.floor,
     floor_int=_vec_floor_int,
-    pi=math.pi,
 )
 
 SCALAR = SimpleNamespace(
-    name="scalar",
     sin=math.sin,
     cos=math.cos,
     arctan=math.atan,
-    arctan2=math.atan2,
-    sqrt=math.sqrt,
     abs=abs,
     where=_where,
     clip=_clip,
@@ -108,8 +98,10 @@ SCALAR = SimpleNamespace(
     maximum=_max,
     floor=math.floor,
     floor_int=math.floor,
-    pi=math.pi,
 )
+
+
+_TWO_PI = 2.0 * math.pi
 
 
 def wrap_angle(xp, a):

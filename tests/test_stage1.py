@@ -135,8 +135,8 @@ def _corrupt(raw: dict, change) -> dict:
         (lambda r: r["acquisition"].pop(), "one entry per run"),
         (lambda r: r["acquisition"].__setitem__(0, "random"), "acquisition entries"),
         (lambda r: r.update(theta="abc"), "wrong type"),
-        (lambda r: r.update(weights=[1, 3]), "three finite numbers"),
-        (lambda r: r.update(weights=[1, "x", 3]), "three numbers"),
+        (lambda r: r.update(weights=[1, 3]), "three non-negative numbers"),
+        (lambda r: r.update(weights=[1, "x", 3]), "weights must be numbers"),
     ],
 )
 def test_loading_a_malformed_dataset_names_the_problem(dataset, tmp_path, change, message) -> None:

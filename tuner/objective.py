@@ -9,6 +9,7 @@ N−2 interior samples of the lap, while e_y and e_ψ are taken over all N sampl
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -87,15 +88,21 @@ def lap_cost(
     return cost_terms(e_y, e_psi, delta, dt, weights).cost
 
 
+def check_weights(values, what: str = "weights") -> tuple[float, float, float]:
+    """J's weights as three floats, or ValueError naming ``what``: the one check for the command
+    line, the session configuration and LF data set files."""
+    try:
+        w = tuple(float(v) for v in values)
+    except (TypeError, ValueError):
+        raise ValueError(f"{what} must be numbers, got {values!r}") from None
+    if len(w) != 3 or not all(math.isfinite(x) and x >= 0 for x in w):
+        raise ValueError(f"{what} must be three non-negative numbers, got {values!r}")
+    return w  # type: ignore[return-value]
+
+
 def parse_weights(text: str) -> tuple[float, float, float]:
     """Parse ``"w1,w2,w3"`` (command-line form); raises ValueError with a readable message."""
     parts = [p.strip() for p in text.split(",")]
     if len(parts) != 3:
         raise ValueError(f"weights need three comma-separated numbers, got {text!r}")
-    try:
-        w = tuple(float(p) for p in parts)
-    except ValueError:
-        raise ValueError(f"weights must be numbers, got {text!r}") from None
-    if not all(np.isfinite(w)) or any(x < 0 for x in w):
-        raise ValueError(f"weights must be finite and non-negative, got {text!r}")
-    return w  # type: ignore[return-value]
+    return check_weights(parts)

@@ -45,7 +45,7 @@ from typing import Any, Self
 import numpy as np
 
 from tuner import store
-from tuner.objective import DEFAULT_WEIGHTS
+from tuner.objective import DEFAULT_WEIGHTS, check_weights
 from tuner.proposal import Proposal
 from tuner.session_records import (
     MANUAL_THETA,
@@ -262,8 +262,11 @@ class Session:
             raise SessionError(
                 f"LF data set is for scenario {lf.scenario!r}, the session for {self.config.scenario!r}"
             )
-        lf_weights = tuple(float(w) for w in getattr(lf, "weights", None) or DEFAULT_WEIGHTS)
-        if lf_weights != tuple(float(w) for w in self.config.weights):
+        try:
+            lf_weights = check_weights(getattr(lf, "weights", None) or DEFAULT_WEIGHTS)
+        except ValueError as exc:
+            raise SessionError(f"LF data set: {exc}") from None
+        if lf_weights != self.config.weights:
             raise SessionError(
                 f"LF data set was scored with weights {lf_weights}, the session uses "
                 f"{tuple(self.config.weights)}: J must mean the same in both fidelities"

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from tuner.objective import DEFAULT_WEIGHTS
+from tuner.objective import DEFAULT_WEIGHTS, check_weights
 from tuner.store import SessionError
 
 THETA_DIM = 6
@@ -91,11 +91,10 @@ class SessionConfig:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        w = tuple(finite(x, "cost weight") for x in self.weights)
-        if len(w) != 3 or any(x < 0 for x in w):
-            raise SessionError(
-                f"cost weights must be three non-negative numbers, got {self.weights}"
-            )
+        try:
+            w = check_weights(self.weights, "cost weights")
+        except ValueError as exc:
+            raise SessionError(str(exc)) from None
         object.__setattr__(self, "weights", w)
         object.__setattr__(self, "failure_cost", finite(self.failure_cost, "failure cost"))
         object.__setattr__(self, "manual_theta", as_theta(self.manual_theta, "manual baseline"))

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from tuner.objective import DEFAULT_WEIGHTS
+from tuner.objective import DEFAULT_WEIGHTS, check_weights
 
 FORMAT = "hil-tuner.lf-dataset"
 FORMAT_VERSION = 1
@@ -132,11 +132,9 @@ class LFDataset:
             raise bad("every term must have one value per run")
         seed = raw.get("seed")
         try:
-            weights = tuple(float(w) for w in raw.get("weights", DEFAULT_WEIGHTS))
-        except (TypeError, ValueError):
-            raise bad("weights must be three numbers") from None
-        if len(weights) != 3 or not all(math.isfinite(w) and w >= 0 for w in weights):
-            raise bad("weights must be three finite numbers >= 0")
+            weights = check_weights(raw.get("weights", DEFAULT_WEIGHTS))
+        except ValueError as exc:
+            raise bad(str(exc)) from None
         return cls(
             theta=theta,
             cost=cost,
@@ -146,7 +144,7 @@ class LFDataset:
             seed=None if seed is None else int(seed),
             acquisition=acquisition,
             versions={str(k): str(v) for k, v in raw.get("versions", {}).items()},
-            weights=weights,  # type: ignore[arg-type]
+            weights=weights,
         )
 
 
@@ -263,7 +261,7 @@ def run_stage1(
         record(theta, _evaluate(objective, theta), kind)
 
     return _dataset(np.asarray(thetas), rows, scenario=scenario, seed=seed,
-                    weights=tuple(float(w) for w in weights))
+                    weights=check_weights(weights))
 
 
 def _dataset(theta: np.ndarray, rows: list[dict[str, Any]], **meta: Any) -> LFDataset:
