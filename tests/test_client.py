@@ -280,7 +280,8 @@ async def test_a_receive_error_does_not_stop_reception():
 
 
 def test_sync_client_runs_a_lap_and_aborts_from_another_thread():
-    with embedded_car("test-vehicle", 20.0) as car, SyncEcuClient(car.bus) as client:
+    with embedded_car("test-vehicle", 20.0, heartbeat_timeout=RELAXED_HEARTBEAT_S) as car, \
+            SyncEcuClient(car.bus) as client:
         client.write_params(GOOD)
         timer = threading.Timer(0.3, client.abort, args=(AbortReason.TOOL_SAFETY,))
         timer.start()

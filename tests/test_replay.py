@@ -27,7 +27,8 @@ FAILING = [0.5] * 6
 
 
 async def _drive(theta, log: McapLogWriter, time_scale: float = 0.0):
-    with embedded_car("test-vehicle", time_scale) as car:
+    # not a heartbeat test: 1 s, so that a stalled test process does not abort the lap
+    with embedded_car("test-vehicle", time_scale, heartbeat_timeout=1.0) as car:
         client = EcuClient(car.bus, log=log)
         await client.start()
         try:
@@ -51,7 +52,7 @@ def live_laps(tmp_path_factory):
 
 def test_replayed_mcap_lap_scores_exactly_as_live(live_laps):
     path, live = live_laps["good"]
-    assert live.status == "completed"
+    assert live.status == "completed", live.reason
     laps, note = replay_file(path)
     assert note is None and len(laps) == 1
     r = laps[0].result
@@ -64,7 +65,7 @@ def test_replayed_mcap_lap_scores_exactly_as_live(live_laps):
 
 def test_replay_keeps_a_failed_lap_failed(live_laps):
     path, live = live_laps["failing"]
-    assert live.status == "failed"
+    assert live.status == "failed", live.reason
     (lap,) = replay_file(path)[0]
     assert lap.result.status == "failed" and lap.result.cost is None
     assert lap.result.max_abs_e_y > 3.0
@@ -128,7 +129,7 @@ from hil_bridge.mcap_log import McapLogWriter
 from hil_bridge.client import EcuClient
 from hil_bridge.embedded import embedded_car
 async def go():
-    with embedded_car("test-vehicle", 10.0) as car:
+    with embedded_car("test-vehicle", 10.0, heartbeat_timeout=1.0) as car:
         log = McapLogWriter({str(path)!r})
         c = EcuClient(car.bus, log=log)
         await c.start()
