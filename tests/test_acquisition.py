@@ -35,6 +35,7 @@ def ar1_with_lower_lf():
     return fit_model("ar1", X_lf, Y_lf, X_hf, Y_hf, seed=0), Y_lf, Y_hf
 
 
+@pytest.mark.filterwarnings("ignore::botorch.exceptions.warnings.NumericsWarning")  # EI on purpose
 @pytest.mark.parametrize("kind", ["ei", "logei"])
 def test_incumbent_is_best_hf_cost_and_ignores_lower_lf_data(ar1_with_lower_lf, kind) -> None:
     model, Y_lf, Y_hf = ar1_with_lower_lf

@@ -39,6 +39,9 @@ SNAPSHOTS = Path(__file__).parent / "snapshots"
 SNAPSHOT = SNAPSHOTS / "console_mid_lap.svg"
 DOCS_SCREENSHOT = Path(__file__).resolve().parents[1] / "docs" / "console.svg"
 UPDATE = os.environ.get("UPDATE_SNAPSHOTS") == "1"
+#: None of these tests is about the ECU's 0.2 s heartbeat watchdog (tests/test_ecu.py is): on a
+#: loaded CI host a late heartbeat aborted a lap mid-test, so the car here waits 1 s.
+RELAXED_CAR = {"heartbeat_timeout": 1.0}
 
 
 @pytest.fixture(scope="module")
@@ -57,12 +60,13 @@ def session_path(tmp_path: Path, lf_set: LFDataset) -> Path:
     return path
 
 
-async def until(pilot, condition, timeout: float = 20.0, what: str = "condition") -> None:
-    """Let the app run until ``condition()`` holds."""
+async def until(pilot, condition, timeout: float = 60.0, what: str = "condition") -> None:
+    """Let the app run until ``condition()`` holds (the timeout only catches a hang: connecting
+    starts the model worker, whose torch import took over 20 s on a loaded host)."""
     deadline = time.monotonic() + timeout
     while not condition():
         if time.monotonic() > deadline:
-            health = pilot.app.client.health if pilot.app.client else None
+            health = pilot.app.client.health if pilot.app.client else pilot.app.connect_text
             raise AssertionError(f"timed out after {timeout:g} s waiting for {what}; {health}")
         await pilot.pause(0.02)
 
@@ -100,7 +104,7 @@ def history_rows(app: ConsoleApp) -> list[list[str]]:
 
 
 async def test_one_stage2_iteration_against_the_simulated_car(session_path: Path) -> None:
-    app = ConsoleApp(session_path, time_scale=FAST)
+    app = ConsoleApp(session_path, time_scale=FAST, car_options=RELAXED_CAR)
     async with app.run_test(size=SIZE) as pilot:
         await connected(pilot, app)
         await pilot.press("n")
@@ -138,7 +142,7 @@ async def test_one_stage2_iteration_against_the_simulated_car(session_path: Path
 
 @pytest.mark.parametrize("key", ["f", "d"])
 async def test_abort_mid_lap_then_failure_or_discard(session_path: Path, key: str) -> None:
-    app = ConsoleApp(session_path, time_scale=2.0)
+    app = ConsoleApp(session_path, time_scale=2.0, car_options=RELAXED_CAR)
     async with app.run_test(size=SIZE) as pilot:
         number = await baseline_lap_running(pilot, app)
         await pilot.press("a")
@@ -168,19 +172,19 @@ async def test_abort_mid_lap_then_failure_or_discard(session_path: Path, key: st
 
 
 async def test_quit_during_a_lap_then_reopen_shows_it_interrupted(session_path: Path) -> None:
-    app = ConsoleApp(session_path, time_scale=2.0)
+    app = ConsoleApp(session_path, time_scale=2.0, car_options=RELAXED_CAR)
     async with app.run_test(size=SIZE) as pilot:
         number = await baseline_lap_running(pilot, app)
         await pilot.press("q")
         await until(pilot, lambda: isinstance(app.screen, QuestionScreen), what="quit question")
         await pilot.press("n")  # stays
-        assert app.busy == "lap" and app.is_running
+        assert app.busy == "lap" and app.is_running, app.last_result
         await pilot.press("q")
         await until(pilot, lambda: isinstance(app.screen, QuestionScreen))
         await pilot.press("y")
         await until(pilot, lambda: not app.is_running, what="exit")
 
-    reopened = ConsoleApp(session_path, time_scale=FAST)
+    reopened = ConsoleApp(session_path, time_scale=FAST, car_options=RELAXED_CAR)
     async with reopened.run_test(size=SIZE) as pilot:
         await until(pilot, lambda: reopened.main is not None and history_rows(reopened))
         row = history_rows(reopened)[-1]
@@ -207,7 +211,7 @@ async def test_snapshot_of_the_main_screen_mid_lap(session_path: Path) -> None:
                      100.0 * k / res.n_samples[0], trace["v"][k], 0.0)
               for k in range(int(0.4 * res.n_samples[0]))]
 
-    app = ConsoleApp(session_path, time_scale=1.0)
+    app = ConsoleApp(session_path, time_scale=1.0, car_options=RELAXED_CAR)
     async with app.run_test(size=SIZE) as pilot:
         await connected(pilot, app)
         await pilot.press("b")
@@ -238,7 +242,7 @@ async def test_snapshot_of_the_main_screen_mid_lap(session_path: Path) -> None:
 
 
 async def test_abort_reaches_the_bus_within_20_ms_of_the_key(session_path: Path) -> None:
-    app = ConsoleApp(session_path, time_scale=FAST / 3)
+    app = ConsoleApp(session_path, time_scale=FAST / 3, car_options=RELAXED_CAR)
     lap_cmd = load_database().get_message_by_name("LAP_CMD")
     async with app.run_test(size=SIZE) as pilot:
         await connected(pilot, app)
@@ -269,3 +273,8 @@ async def test_abort_reaches_the_bus_within_20_ms_of_the_key(session_path: Path)
     # shared host ran at half speed, so the first (mid-lap) press only has to be far inside 0.1 s
     assert statistics.median(latencies) <= 0.020
     assert 0 <= latencies[0] <= 0.100
+
+
+def test_car_options_are_refused_with_a_real_bus(session_path: Path) -> None:
+    with pytest.raises(ValueError, match="embedded car"):
+        ConsoleApp(session_path, interface="socketcan", channel="vcan0", car_options=RELAXED_CAR)

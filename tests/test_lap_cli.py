@@ -29,7 +29,7 @@ def run_json(capsys, *argv: str) -> tuple[int, dict]:
 def test_completed_lap_json_matches_the_simulation_and_logs(capsys, tmp_path):
     log = tmp_path / "lap.mcap"
     code, row = run_json(capsys, "--theta", GOOD, "--log", str(log))
-    assert code == 0
+    assert code == 0, row
     for key in ("cost", "completed", "e_y_rms", "e_psi_rms", "ddelta_rms", "lap_time",
                 "max_abs_e_y", "status", "stats"):
         assert key in row

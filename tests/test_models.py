@@ -160,7 +160,7 @@ def test_noise_variance_stays_in_its_configurable_box() -> None:
     noisy = lambda X: ((X - 0.5) ** 2).sum(-1) + 0.3 * rng.normal(size=len(X))
     Y_lf, Y_hf = noisy(X_lf), noisy(X_hf)
     sfgp = fit_model("sfgp", X_lf, Y_lf, X_hf, Y_hf, seed=0, noise_bounds=(1e-3, 1e-2))
-    assert 1e-3 <= float(sfgp.likelihood.noise) <= 1e-2
+    assert 1e-3 <= sfgp.likelihood.noise.item() <= 1e-2
     ar1 = fit_model("ar1", X_lf, Y_lf, X_hf, Y_hf, seed=0)  # default box [1e-5, 2e-4]
     noise = ar1.likelihood.noise_covar.noise.detach().numpy()
     assert noise.shape == (2,) and np.all((noise >= 1e-5) & (noise <= 2e-4))

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import gc
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from contextlib import ExitStack, suppress
 from pathlib import Path
 from typing import Any, ClassVar
@@ -115,10 +115,15 @@ class ConsoleApp(App):
         scenario: str = DEFAULT_SCENARIO,
         log_dir: str | Path | None = None,
         stage1_init: int = 8,
+        car_options: Mapping[str, Any] | None = None,
     ) -> None:
+        """``car_options`` go to :func:`hil_bridge.embedded.embedded_car` (tests relax its
+        heartbeat watchdog on a loaded machine); they need the embedded car."""
         super().__init__()
         if (interface is None) != (channel is None):
             raise ValueError("give both interface and channel, or neither (embedded car)")
+        if car_options and interface is not None:
+            raise ValueError("car options are for the embedded car, not a real bus")
         if not (time_scale >= 0 and math.isfinite(time_scale)):
             raise ValueError(f"time scale must be a finite number >= 0, got {time_scale}")
         self.session_path = Path(session_path)
@@ -127,6 +132,7 @@ class ConsoleApp(App):
         self.log_dir = Path(log_dir) if log_dir else self.session_path.with_name(
             self.session_path.stem + "_logs")
         self.stage1_init = stage1_init
+        self.car_options = dict(car_options or {})
         self.session: Session | None = None
         self.client: Any = None
         self._resources = ExitStack()  # the embedded car or the real bus
@@ -236,7 +242,8 @@ class ConsoleApp(App):
                 from hil_bridge.embedded import open_embedded_bus
 
                 bus = self._resources.enter_context(
-                    open_embedded_bus(scenario=self.scenario, time_scale=self.time_scale))
+                    open_embedded_bus(scenario=self.scenario, time_scale=self.time_scale,
+                                      **self.car_options))
             else:
                 from hil_bridge.embedded import open_bus
 
