@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from hil_bridge.realtime import freeze_heap
 from hil_bridge.recorder import DT
 from tuner.objective import cost_terms
 
@@ -78,6 +79,7 @@ async def drive_trial(session, client, trial, *, log_dir: str | Path | None = No
     """mark running → drive the lap → tell the outcome. Returns ``(trial, lap_result)``."""
     log_path = lap_log_path(log_dir, trial.number)
     session.mark_running(trial.number, str(log_path) if log_path else None)
+    freeze_heap()  # no long GC pause may delay the heartbeat during the lap
     try:
         result = await client.run_lap(on_sample=on_sample)
     finally:

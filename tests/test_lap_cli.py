@@ -90,3 +90,11 @@ def test_user_errors_exit_2_with_one_line(capsys, argv, message):
     assert main(["lap", *argv]) == 2
     err = capsys.readouterr().err.strip()
     assert message in err and len(err.splitlines()) == 1
+
+
+
+def test_a_long_gc_pass_during_the_lap_does_not_lose_the_heartbeat(capsys, long_gc_passes):
+    """``hil-tune lap`` freezes the heap before the lap (a long test process lost a lap this way)."""
+    code, row = run_json(capsys, "--theta", GOOD, "--time-scale", "10")
+    assert code == 0, row
+    assert len(long_gc_passes) >= 5 and max(long_gc_passes) < 0.1, long_gc_passes

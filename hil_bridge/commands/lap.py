@@ -74,6 +74,7 @@ def run(args: argparse.Namespace) -> int:
     from hil_bridge.embedded import DEFAULT_SCENARIO, open_bus, open_embedded_bus
     from hil_bridge.envelope import Envelope, EnvelopeError, EnvelopeSpecError
     from hil_bridge.mcap_log import McapLogWriter
+    from hil_bridge.realtime import freeze_heap
 
     _check_args(args)
     theta = parse_theta(args.theta)
@@ -107,6 +108,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"{where}: set {written.set_id} confirmed after {written.attempts} "
                   f"attempt(s); driving the lap …", file=sys.stderr)
         on_sample, finish_progress = _progress_view()
+        freeze_heap()  # no long GC pause may delay the heartbeat during the lap
         result = client.run_lap(on_sample=on_sample, timeout=args.timeout)
         finish_progress()
 

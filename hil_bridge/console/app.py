@@ -15,7 +15,6 @@ itself (``abort_now``), never queued behind a worker.
 
 from __future__ import annotations
 
-import gc
 import math
 from collections.abc import Callable, Mapping
 from contextlib import ExitStack, suppress
@@ -49,6 +48,7 @@ from hil_bridge.console.widgets import (
     StatusBar,
 )
 from hil_bridge.objectives import LF_SCENARIO
+from hil_bridge.realtime import freeze_heap
 from hil_bridge.recorder import DT, Sample
 from tuner.objective import cost_terms
 from tuner.session import Session, SessionConfig, SessionError, Trial
@@ -57,18 +57,6 @@ DEFAULT_SCENARIO = "test-vehicle"
 LIVE_REFRESH_S = 0.25  # live lap view; plotext renders in Python, so not faster
 STATUS_REFRESH_S = 0.5
 WORKER_START_TIMEOUT_S = 60.0
-
-
-def freeze_heap() -> None:
-    """Move every object alive now out of the cyclic GC's reach (``gc.freeze``).
-
-    A full collection of the console's heap (Textual, Rich, cantools) took 0.11–0.14 s on the
-    test machines and holds the GIL throughout, so the client thread misses a heartbeat and the
-    car drops to its safe set. Freezing after start-up and after each lap keeps full collections
-    to the objects made since. Cost: cyclic garbage made before a freeze is never reclaimed
-    (objects whose reference count drops to zero still are), a small leak per lap.
-    """
-    gc.freeze()
 
 
 def lap_picture(samples: list[Sample], weights: tuple[float, float, float]) -> LapPicture | None:
@@ -432,7 +420,6 @@ class ConsoleApp(App):
         self._samples_drawn = -1  # redraw once with the final samples
         self._set_busy(None)
         self.refresh_session_view()
-        freeze_heap()
 
     @staticmethod
     def _lap_outcome_text(trial: Trial, result: Any) -> Text:

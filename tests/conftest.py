@@ -1,0 +1,43 @@
+"""Fixtures shared by several test modules."""
+
+from __future__ import annotations
+
+import gc
+import threading
+import time
+from collections.abc import Iterator
+
+import pytest
+
+
+@pytest.fixture
+def long_gc_passes() -> Iterator[list[float]]:
+    """A heap whose full collection holds the GIL longer than the ECU's 0.2 s heartbeat watchdog,
+    and a full collection every 0.3 s from another thread while the test runs; yields the
+    durations of those collections. Code that drives a lap must freeze the heap
+    (:func:`hil_bridge.realtime.freeze_heap`) or the car aborts the lap with HEARTBEAT_LOST."""
+    junk: list[list[int]] = []
+    pause = 0.0
+    while pause < 0.3 and len(junk) < 20_000_000:
+        junk.extend([i] for i in range(1_000_000))
+        t0 = time.perf_counter()
+        gc.collect()
+        pause = time.perf_counter() - t0
+    assert pause >= 0.3, "could not build a heap slow enough to collect"
+    stop, passes = threading.Event(), []
+
+    def collect_often() -> None:
+        while not stop.wait(0.3):
+            t0 = time.perf_counter()
+            gc.collect()
+            passes.append(time.perf_counter() - t0)
+
+    collector = threading.Thread(target=collect_often, name="long-gc-passes")
+    collector.start()
+    try:
+        yield passes
+    finally:
+        stop.set()
+        collector.join()
+        gc.unfreeze()
+        del junk

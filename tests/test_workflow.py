@@ -1,0 +1,29 @@
+"""The stage-2 lap workflow (write, drive, tell) against the simulated car on a virtual bus."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from hil_bridge.client import EcuClient
+from hil_bridge.embedded import open_embedded_bus
+from hil_bridge.workflow import drive_trial, write_trial
+from tuner.session import Session, SessionConfig
+
+
+async def test_a_long_gc_pass_during_the_lap_does_not_lose_the_heartbeat(
+    tmp_path: Path, long_gc_passes: list[float]
+) -> None:
+    """drive_trial (the console's and the demo's lap) freezes the heap before the lap."""
+    with Session.create(tmp_path / "s.db", SessionConfig(scenario="nominal")) as session, \
+            open_embedded_bus("test-vehicle", time_scale=10.0) as bus:
+        client = EcuClient(bus)
+        await client.start()
+        try:
+            trial = session.add_baseline("baseline-manual")
+            await write_trial(client, trial, log_dir=tmp_path)
+            told, result = await drive_trial(session, client, trial, log_dir=tmp_path)
+        finally:
+            await client.close()
+    assert result.status == "completed" and told.status == "completed", result.reason
+    assert told.cost is not None and (tmp_path / f"lap_{trial.number:03d}.mcap").exists()
+    assert len(long_gc_passes) >= 5 and max(long_gc_passes) < 0.1, long_gc_passes
