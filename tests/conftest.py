@@ -10,6 +10,18 @@ from collections.abc import Iterator
 import pytest
 
 
+@pytest.fixture(autouse=True)
+def _frozen_heap() -> None:
+    """Freeze what earlier tests left on the heap, as the lap drivers do in an application.
+
+    One pytest process holds far more than any application (torch, Textual apps, hundreds of
+    tests' leftovers), and a full GC pass over it held the GIL past the ECU's 0.2 s heartbeat
+    watchdog. The apps freeze their own heap (tested with :func:`long_gc_passes`, whose heap is
+    built after this freeze); this keeps a test's GC passes to what the test itself made.
+    """
+    gc.freeze()
+
+
 @pytest.fixture
 def long_gc_passes() -> Iterator[list[float]]:
     """A heap whose full collection holds the GIL longer than the ECU's 0.2 s heartbeat watchdog,
