@@ -264,11 +264,11 @@ def simulate_laps(
     return out
 
 
-
 def simulate_scenario(theta, scenario: str, **kwargs) -> LapResults:
     """:func:`simulate_laps` on a named scenario's plant (its parameters and its effects)."""
     sc = get_scenario(scenario)
     return simulate_laps(theta, sc.params, effects=sc.effects, **kwargs)
+
 
 def _run(theta, params, effects, setup, failure_cost, weights, want_traces) -> LapResults:
     rec_keys = TRACE_KEYS[1:] if want_traces else ("e_y", "e_psi", "delta")
