@@ -44,13 +44,14 @@ from dbc.database import (
     load_database,
     message,
 )
+from dbc.errors import HilTunerError
 
 SignalValue = int | float
 # what cantools/bitstruct raise on payloads they cannot decode (they share no base class)
 _DECODE_ERRORS = (CantoolsError, ValueError, KeyError, IndexError, TypeError, struct.error)
 
 
-class EncodeError(ValueError):
+class EncodeError(HilTunerError, ValueError):
     """A frame could not be built from the given values (missing, unknown or out-of-range)."""
 
 

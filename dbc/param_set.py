@@ -21,8 +21,8 @@ import can
 
 from dbc.codec import Codec, EncodeError, SignalValue
 from dbc.database import AckStatus, NackReason, message
+from dbc.theta import SAFE_THETA_NORMALISED, THETA_NAMES, to_physical
 
-PARAM_NAMES: tuple[str, ...] = ("k_p", "k_i", "k_d", "k_psi", "t_d", "t_out")
 #: The frames of a set in sending order and the parameters each carries.
 PARAM_FRAMES: tuple[tuple[str, tuple[str, str]], ...] = (
     ("PARAM_SET_A", ("k_p", "k_i")),
@@ -54,22 +54,27 @@ def _raw(name: str, value: float) -> int:
 def quantise(theta: Sequence[float]) -> tuple[float, ...]:
     """θ as the ECU will decode it: each value rounded to the DBC resolution (1e-6)."""
     _check_theta(theta)
-    return tuple(_raw(n, v) * _signal(n).scale for n, v in zip(PARAM_NAMES, theta))
+    return tuple(_raw(n, v) * _signal(n).scale for n, v in zip(THETA_NAMES, theta))
+
+
+def safe_theta() -> tuple[float, ...]:
+    """:data:`~dbc.theta.SAFE_THETA_NORMALISED` in physical units, quantised to the DBC."""
+    return quantise(to_physical(SAFE_THETA_NORMALISED).tolist())
 
 
 def set_crc(set_id: int, theta: Sequence[float]) -> int:
     """CRC-32 (zlib) over the set id byte and the six raw values, 3 bytes little-endian each."""
     _check_theta(theta)
     data = bytearray([set_id & 0xFF])
-    for name, value in zip(PARAM_NAMES, theta):
+    for name, value in zip(THETA_NAMES, theta):
         data += _raw(name, value).to_bytes(3, "little")
     return zlib.crc32(bytes(data))
 
 
 def _check_theta(theta: Sequence[float]) -> None:
-    if len(theta) != len(PARAM_NAMES):
-        raise EncodeError(f"θ needs {len(PARAM_NAMES)} values ({', '.join(PARAM_NAMES)})")
-    for name, value in zip(PARAM_NAMES, theta):
+    if len(theta) != len(THETA_NAMES):
+        raise EncodeError(f"θ needs {len(THETA_NAMES)} values ({', '.join(THETA_NAMES)})")
+    for name, value in zip(THETA_NAMES, theta):
         lo, hi = param_limits(name)
         ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
         if not (ok and math.isfinite(value) and lo <= float(value) <= hi):
@@ -83,7 +88,7 @@ def param_set_frames(
     if not isinstance(set_id, int) or not 1 <= set_id <= 255:
         raise EncodeError(f"set id must be 1..255 (0 is the ECU's safe set), got {set_id!r}")
     _check_theta(theta)
-    values = dict(zip(PARAM_NAMES, (float(v) for v in theta)))
+    values = dict(zip(THETA_NAMES, (float(v) for v in theta)))
     return [
         codec.encode(
             frame_name,
@@ -115,7 +120,7 @@ class AssembledSet:
     """What the ECU's reassembler concluded about one set.
 
     ``reason`` is ``NackReason.NONE`` for a complete, valid set (``theta`` holds the six values in
-    :data:`PARAM_NAMES` order); otherwise the reason to send in a REJECTED PARAM_ACK.
+    :data:`THETA_NAMES` order); otherwise the reason to send in a REJECTED PARAM_ACK.
     """
 
     set_id: int
@@ -171,7 +176,7 @@ class ParamSetAssembler:
         self._next = index + 1
         if self._next < len(PARAM_FRAMES):
             return None
-        theta = tuple(self._values[p] for p in PARAM_NAMES)
+        theta = tuple(self._values[p] for p in THETA_NAMES)
         self._reset()
         if set_id == SAFE_SET_ID:
             return AssembledSet(set_id, theta, NackReason.RESERVED_SET_ID)

@@ -26,7 +26,7 @@ import numpy as np
 
 from dbc import Codec
 from hil_bridge.client import EcuClient
-from hil_bridge.embedded import embedded_car
+from hil_bridge.simulated_car import embedded_car
 
 RATES_HZ = (1_000, 2_000, 5_000, 10_000, 20_000, 40_000)
 STEP_S = 0.5
@@ -132,7 +132,7 @@ def _sustained(step: dict[str, Any]) -> bool:
 
 async def _abort_latencies(repeats: int) -> list[float]:
     out: list[float] = []
-    with embedded_car("test-vehicle", 5.0) as car:
+    with embedded_car(time_scale=5.0) as car:
         sniffer = can.Bus(interface="virtual", channel=car.channel)
         seen: list[float] = []
         stop = threading.Event()

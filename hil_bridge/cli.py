@@ -12,8 +12,8 @@ import pkgutil
 import sys
 from typing import NoReturn
 
+from dbc.errors import HilTunerError
 from hil_bridge import commands
-from hil_bridge.errors import UserError
 
 
 class _ArgumentParser(argparse.ArgumentParser):
@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
         return int(exc.code or 0)
     try:
         return int(args.func(args) or 0)
-    except UserError as exc:
+    except HilTunerError as exc:  # bad input, unreachable bus, refused write, damaged file
         print(f"hil-tune {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # e.g. `hil-tune … | head`

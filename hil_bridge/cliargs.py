@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -14,7 +15,7 @@ from hil_bridge.errors import UserError
 
 def parse_theta(text: str) -> np.ndarray:
     """``"t1,…,t6"`` → normalised θ [6]; UserError naming what is wrong."""
-    from sim_ecu.controller import THETA_TABLE, validate_theta
+    from dbc.theta import THETA_TABLE, validate_theta
 
     parts = [p for p in text.replace(" ", "").split(",") if p != ""]
     try:
@@ -59,7 +60,7 @@ def add_theta_arg(p: argparse.ArgumentParser, required: bool = True) -> None:
 
 
 def theta_table_help() -> str:
-    from sim_ecu.controller import THETA_TABLE
+    from dbc.theta import THETA_TABLE
 
     rows = [f"  θ{i + 1} {t.name:6s} {t.low:g}…{t.high:g} {t.unit:10s} {t.meaning}"
             for i, t in enumerate(THETA_TABLE)]
@@ -67,9 +68,17 @@ def theta_table_help() -> str:
 
 
 def writable_path(path: str, what: str) -> Path:
+    """An output file the user named, checked before any work: its directory exists and is
+    writable, and it is not itself a directory; UserError saying which it is otherwise."""
     p = Path(path)
-    if p.parent and not p.parent.exists():
-        raise UserError(f"{what}: directory {str(p.parent)!r} does not exist")
+    parent = p.parent
+    if not parent.is_dir():
+        state = "is not a directory" if parent.exists() else "does not exist"
+        raise UserError(f"{what}: {str(parent)!r} {state}")
+    if p.is_dir():
+        raise UserError(f"{what}: {str(p)!r} is a directory, give a file name")
+    if not os.access(p if p.exists() else parent, os.W_OK):
+        raise UserError(f"{what}: {str(p if p.exists() else parent)!r} is not writable")
     return p
 
 

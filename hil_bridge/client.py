@@ -58,16 +58,12 @@ from dbc import (
     quantise,
     set_crc,
 )
+from dbc.errors import HilTunerError
+from dbc.lap_contract import TELEMETRY_MESSAGES
+from dbc.theta import to_normalised, to_physical, validate_theta
 from hil_bridge.envelope import Envelope
 from hil_bridge.mcap_log import EventKind, McapLogWriter
-from hil_bridge.recorder import (
-    TELEMETRY_MESSAGES,
-    LapRecorder,
-    LapResult,
-    Sample,
-    decode_stats_delta,
-)
-from sim_ecu.controller import to_normalised, to_physical, validate_theta
+from hil_bridge.recorder import LapRecorder, LapResult, Sample, decode_stats_delta
 
 #: No telemetry and no LAP_STATUS for this long during a lap: the ECU is taken for dead.
 ECU_SILENCE_S = 1.0
@@ -94,11 +90,11 @@ _ARM_REFUSALS = (LapReason.NO_CONFIRMED_SET, LapReason.HEARTBEAT_LOST, LapReason
 T = TypeVar("T")
 
 
-class ParamWriteError(RuntimeError):
+class ParamWriteError(HilTunerError):
     """A parameter set could not be confirmed by the ECU."""
 
 
-class AckTimeout(ParamWriteError):
+class AckTimeout(ParamWriteError, TimeoutError):
     """No attempt got a valid acknowledgement (none arrived, or its set CRC did not match)."""
 
 
@@ -111,11 +107,11 @@ class ParamRejected(ParamWriteError):
         super().__init__(f"ECU rejected parameter set {set_id}: {self.reason.name}")
 
 
-class NoConfirmedSet(RuntimeError):
+class NoConfirmedSet(HilTunerError):
     """run_lap was called before a parameter set was written and confirmed."""
 
 
-class ClientStateError(RuntimeError):
+class ClientStateError(HilTunerError):
     """The client is not started, already closed, or already running a lap."""
 
 

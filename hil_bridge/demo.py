@@ -21,10 +21,9 @@ from typing import Any
 import numpy as np
 
 from hil_bridge.errors import UserError
-from hil_bridge.objectives import LF_SCENARIO
-from hil_bridge.workflow import drive_trial, write_trial
-
-CAR_SCENARIO = "test-vehicle"
+from hil_bridge.sim_objective import LF_SCENARIO
+from hil_bridge.simulated_car import DEFAULT_SCENARIO as CAR_SCENARIO
+from hil_bridge.stage2 import drive_trial, write_trial
 
 
 @dataclass
@@ -43,8 +42,8 @@ def say(msg: str) -> None:
 
 
 def _stage1(s: DemoSettings):
-    from hil_bridge.objectives import sim_objective
     from hil_bridge.progress import ProgressLine
+    from hil_bridge.sim_objective import sim_objective
     from tuner.stage1 import run_stage1
 
     total = 8 + s.n_ipv + s.n_ei
@@ -80,7 +79,7 @@ async def _drive(session, client, trial, s: DemoSettings, label: str):
 
 async def run_stage2(session, s: DemoSettings) -> None:
     from hil_bridge.client import EcuClient
-    from hil_bridge.embedded import open_embedded_bus
+    from hil_bridge.simulated_car import open_embedded_bus
 
     (s.out / "logs").mkdir(parents=True, exist_ok=True)
     with open_embedded_bus(scenario=CAR_SCENARIO, time_scale=s.time_scale) as bus:
@@ -103,8 +102,8 @@ async def run_stage2(session, s: DemoSettings) -> None:
 
 
 def report(session, s: DemoSettings, wall: float) -> dict[str, Any]:
-    from hil_bridge.objectives import sim_cost
     from hil_bridge.plots import plot_cost_per_query, plot_sim_vs_true
+    from hil_bridge.sim_objective import sim_cost
 
     trials = session.trials()
     props = [t for t in trials if t.kind == "proposal"]

@@ -5,7 +5,7 @@ separate, operator-owned decision. The bridge checks θ against this envelope in
 ``EcuClient.write_params`` before a single frame is built, whatever the caller asks, so a bug in
 the optimiser (or a hand-typed θ) can never reach the ECU outside the agreed bounds.
 
-The default envelope is the controller's own table (``sim_ecu.controller.THETA_TABLE``). An
+The default envelope is the contract's θ table (:data:`dbc.theta.THETA_TABLE`). An
 envelope can only be *narrower*: it is given as a mapping ``{name: [min, max]}`` (physical units,
 DBC signal names ``k_p, k_i, k_d, k_psi, t_d, t_out``), as JSON text of that mapping, or as the
 command-line form ``k_p=0:0.05,t_d=0.01:0.2``.
@@ -18,14 +18,15 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
-from sim_ecu.controller import THETA_TABLE
+from dbc.errors import HilTunerError
+from dbc.theta import THETA_TABLE
 
 
-class EnvelopeError(ValueError):
+class EnvelopeError(HilTunerError, ValueError):
     """θ is outside the safe envelope (the message names parameter, value and bound)."""
 
 
-class EnvelopeSpecError(ValueError):
+class EnvelopeSpecError(HilTunerError, ValueError):
     """An envelope description cannot be used (unknown name, bad numbers, wider than allowed)."""
 
 

@@ -40,6 +40,8 @@ from mcap.records import Channel, Footer, Message, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from dbc.errors import HilTunerError
+
 RAW_TOPIC = "/can/raw"
 DECODED_TOPIC = "/can/decoded"
 EVENTS_TOPIC = "/events"
@@ -135,7 +137,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 _TOPICS = {RAW_SCHEMA: RAW_TOPIC, DECODED_SCHEMA: DECODED_TOPIC, EVENT_SCHEMA: EVENTS_TOPIC}
 
 
-class McapLogError(ValueError):
+class McapLogError(HilTunerError, ValueError):
     """The file is not a readable MCAP log (wrong format, empty)."""
 
 

@@ -28,13 +28,8 @@ from typing import Any
 import numpy as np
 
 from dbc import DecodeStats
-from sim_ecu.lap import FAIL_E_Y
+from dbc.lap_contract import DT, FAIL_E_Y, PROGRESS, SAMPLE_COUNTER_MODULO, STEER, TRACKING
 from tuner.objective import DEFAULT_WEIGHTS, cost_terms
-
-TRACKING, STEER, PROGRESS = "TELEM_TRACKING", "TELEM_STEER", "TELEM_PROGRESS"
-TELEMETRY_MESSAGES: tuple[str, ...] = (TRACKING, STEER, PROGRESS)
-SAMPLE_COUNTER_MODULO = 65536
-DT = 0.01  # s, controller period: sample k is at k·DT (DBC comment of TELEM_TRACKING)
 
 #: Every status a lap result can have.
 LAP_STATUSES = ("completed", "failed", "aborted", "invalid", "timeout", "error")

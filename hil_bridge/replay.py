@@ -5,7 +5,8 @@ laps recorded by any CAN tool can be scored. The frames go through the same :cla
 and the same :class:`~hil_bridge.recorder.LapRecorder` as live, so a replayed lap scores exactly
 as it did live. Laps are delimited by the ECU's LAP_STATUS: a lap starts when the state becomes
 RUNNING and ends at COMPLETED / FAILED / ABORTED; a log that ends mid-lap gives an "error" lap.
-θ is recovered from the tool's PARAM_SET frames of the set the lap ran with.
+θ is recovered from the tool's PARAM_SET frames of the set the lap ran with, reassembled by the
+ECU's own :class:`dbc.ParamSetAssembler` (a set the ECU would have refused is not taken).
 """
 
 from __future__ import annotations
@@ -18,7 +19,9 @@ from pathlib import Path
 import can
 import numpy as np
 
-from dbc import Codec, LapReason, LapState
+from dbc import Codec, LapReason, LapState, ParamSetAssembler
+from dbc.errors import HilTunerError
+from dbc.theta import to_normalised
 from hil_bridge.recorder import LapRecorder, LapResult, decode_stats_delta
 from tuner.objective import DEFAULT_WEIGHTS
 
@@ -27,7 +30,7 @@ END_STATES = {LapState.COMPLETED: "completed", LapState.FAILED: "failed",
 PYTHON_CAN_SUFFIXES = (".blf", ".asc", ".log", ".trc", ".csv")
 
 
-class ReplayError(ValueError):
+class ReplayError(HilTunerError, ValueError):
     """The log cannot be read; the message says why."""
 
 
@@ -77,34 +80,27 @@ def _safe(frames: Iterable[can.Message], path: str) -> Iterator[can.Message]:
 def split_laps(frames: Iterable[can.Message], *, weights=DEFAULT_WEIGHTS, max_lost: int = 0,
                path: str = "log") -> list[ReplayedLap]:
     """Every lap in a frame stream, scored with ``weights``."""
-    from sim_ecu.controller import THETA_TABLE, to_normalised
-
     codec = Codec()
-    sets: dict[int, dict[str, float]] = {}  # set id → physical θ written by the tool
-    partial: dict[int, dict[str, float]] = {}
+    assembler = ParamSetAssembler()
+    sets: dict[int, tuple[float, ...]] = {}  # set id → physical θ written by the tool
     laps: list[ReplayedLap] = []
     rec: LapRecorder | None = None
     stats0 = None
     start = 0.0
-    names = [t.name for t in THETA_TABLE]
     for frame in _safe(frames, path):
         d = codec.decode(frame)
         if d is None:
             continue
         name, sig = d
         if name.startswith("PARAM_SET_"):
-            sid = int(sig["set_id"])
-            if name == "PARAM_SET_A":
-                partial[sid] = {}
-            partial.setdefault(sid, {}).update({k: float(v) for k, v in sig.items() if k in names})
-            if name == "PARAM_SET_C" and len(partial[sid]) == len(names):
-                sets[sid] = partial.pop(sid)
+            verdict = assembler.feed(name, sig, float(frame.timestamp))
+            if verdict is not None and verdict.accepted:
+                sets[verdict.set_id] = verdict.theta
         elif name == "LAP_STATUS":
             state = LapState(int(sig["state"]))
             if state == LapState.RUNNING and rec is None:
                 sid = int(sig["set_id"])
-                phys = sets.get(sid)
-                theta_phys = tuple(phys[n] for n in names) if phys else None
+                theta_phys = sets.get(sid)
                 theta = (tuple(float(v) for v in np.clip(to_normalised(theta_phys), 0, 1))
                          if theta_phys else None)
                 rec = LapRecorder(set_id=sid, theta=theta, theta_physical=theta_phys,

@@ -19,8 +19,9 @@ Feedforward: δ_FFW = κ_ref·(L + K_us·v²), the steady-state steering of the 
 part plus understeer gradient). The controller never knows the plant it drives: every scenario is
 controlled with the nominal model, which is what makes perturbed plants a fidelity gap.
 
-Normalised θ ∈ [0,1]⁶ maps linearly to the physical ranges of :data:`THETA_TABLE`, the one table
-used by the simulator, the ECU and the bridge (the DBC carries the physical values).
+Normalised θ ∈ [0,1]⁶ maps linearly to the physical ranges of :data:`dbc.theta.THETA_TABLE`, the
+contract's one table, used by the simulator, the ECU and the bridge (the DBC carries the physical
+values).
 """
 
 from __future__ import annotations
@@ -30,60 +31,16 @@ from typing import NamedTuple
 
 import numpy as np
 
+from dbc.lap_contract import DT
+from dbc.theta import to_physical
 from sim_ecu.vehicle import Drivetrain, VehicleParams
-
-
-class ThetaSpec(NamedTuple):
-    name: str  # DBC signal name
-    low: float
-    high: float
-    unit: str
-    meaning: str
-
-
-#: θ_i: normalised [0,1] → physical [low, high], linearly.
-THETA_TABLE: tuple[ThetaSpec, ...] = (
-    ThetaSpec("k_p", 0.0, 0.08, "rad/m", "proportional gain on e_y"),
-    ThetaSpec("k_i", 0.0, 0.04, "rad/(m·s)", "integral gain on e_y"),
-    ThetaSpec("k_d", 0.0, 0.03, "rad·s/m", "derivative gain on e_y"),
-    ThetaSpec("k_psi", 0.0, 0.8, "rad/rad", "heading-loop gain on e_ψ"),
-    ThetaSpec("t_d", 0.005, 0.3, "s", "derivative-filter time constant"),
-    ThetaSpec("t_out", 0.005, 0.3, "s", "output-filter time constant"),
-)
-THETA_NAMES = tuple(t.name for t in THETA_TABLE)
-_LOW = np.array([t.low for t in THETA_TABLE])
-_SPAN = np.array([t.high - t.low for t in THETA_TABLE])
-
-
-def to_physical(theta: np.ndarray) -> np.ndarray:
-    """Normalised θ [..., 6] in [0,1] → physical values."""
-    return _LOW + _SPAN * np.asarray(theta, dtype=float)
-
-
-def to_normalised(phys: np.ndarray) -> np.ndarray:
-    """Physical θ [..., 6] → normalised [0,1] coordinates (not clipped)."""
-    return (np.asarray(phys, dtype=float) - _LOW) / _SPAN
-
-
-def validate_theta(theta) -> np.ndarray:
-    """θ as a float array [n, 6] within [0,1]; ValueError with a readable message otherwise."""
-    arr = np.asarray(theta, dtype=float)
-    if arr.ndim == 1:
-        arr = arr[None, :]
-    if arr.ndim != 2 or arr.shape[1] != len(THETA_TABLE):
-        raise ValueError(f"θ needs {len(THETA_TABLE)} values per row, got shape {np.shape(theta)}")
-    if not np.all(np.isfinite(arr)):
-        raise ValueError("θ contains NaN or infinite values")
-    if np.any(arr < 0.0) or np.any(arr > 1.0):
-        raise ValueError("θ is normalised: every value must lie in [0, 1]")
-    return arr
 
 
 @dataclass(frozen=True)
 class ControllerConfig:
     """Fixed (non-tuned) settings of the control system."""
 
-    dt: float = 0.01  # s, controller period (100 Hz)
+    dt: float = DT  # s, controller period (100 Hz), the telemetry sample period
     delta_max: float = 0.55  # rad, road-wheel saturation
     delta_rate: float = 0.8  # rad/s, road-wheel rate limit
     i_limit: float = 0.05  # rad, clamp of the integral contribution

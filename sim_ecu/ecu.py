@@ -6,11 +6,11 @@ only through :mod:`dbc` (one :class:`dbc.Codec`), and drives :class:`sim_ecu.lap
 same lap :func:`sim_ecu.lap.simulate_laps` runs, so J computed on the bridge from the streamed
 telemetry equals the simulation's J of the quantised θ.
 
-Protocol (``/work/briefs/protocol.md``; summary):
+Protocol (``docs/protocol.md``; summary):
 - HB_ECU (mode, active set id) and LAP_STATUS every 100 ms of wall time; LAP_STATUS also on
   every change.
 - PARAM_SET_A/B/C → PARAM_ACK: refused while a lap is ARMED/RUNNING (LAP_ACTIVE) or outside the
-  controller's :data:`~sim_ecu.controller.THETA_TABLE` (OUT_OF_RANGE); an accepted set becomes the
+  contract's :data:`~dbc.theta.THETA_TABLE` (OUT_OF_RANGE); an accepted set becomes the
   applied, confirmed set.
 - LAP_CMD ARM (needs the confirmed set's id, else IDLE/NO_CONFIRMED_SET), START (needs ARMED,
   else IDLE/NOT_ARMED), ABORT (any state, at once: no telemetry after it, ABORTED with the echoed
@@ -35,7 +35,6 @@ Must not import torch (it runs in the emulated VM): numpy, python-can, cantools 
 
 from __future__ import annotations
 
-import errno
 import logging
 import threading
 import time
@@ -56,26 +55,26 @@ from dbc import (
     NackReason,
     ParamSetAssembler,
     cycle_time_s,
-    quantise,
 )
+from dbc.bus import open_bus
 from dbc.database import message
-from dbc.param_set import PARAM_NAMES, SAFE_SET_ID, ack_signals
-from sim_ecu.controller import THETA_TABLE, to_normalised, to_physical
-from sim_ecu.faults import NO_FAULTS, TELEMETRY_MESSAGES, FaultInjection, LapFaults
+from dbc.errors import HilTunerError
+from dbc.lap_contract import HEARTBEAT_TIMEOUT_S, TELEMETRY_MESSAGES
+from dbc.param_set import SAFE_SET_ID, ack_signals, safe_theta
+from dbc.theta import SAFE_THETA_NORMALISED, THETA_NAMES, THETA_TABLE, to_normalised
+from sim_ecu.faults import NO_FAULTS, FaultInjection, LapFaults
 from sim_ecu.lap import LapSample, LapSetup, SingleLap
 from sim_ecu.scenarios import Scenario, get_scenario
 
 log = logging.getLogger(__name__)
 
-#: The built-in safe set (id 0): the nominal, manual-like tuning, normalised → physical, quantised
-#: to the DBC resolution. Applied at power-up and whenever the tool heartbeat is lost.
-SAFE_THETA_NORMALISED: tuple[float, ...] = (0.49, 0.42, 0.82, 0.73, 0.32, 0.28)
-SAFE_THETA: tuple[float, ...] = quantise(to_physical(np.array(SAFE_THETA_NORMALISED)).tolist())
+#: The built-in safe set (id 0) as the ECU applies it (physical, DBC-quantised): at power-up and
+#: whenever the tool heartbeat is lost.
+SAFE_THETA: tuple[float, ...] = safe_theta()
 
 STATUS_PERIOD_S = cycle_time_s("LAP_STATUS") or 0.1
 HEARTBEAT_PERIOD_S = cycle_time_s("HB_ECU") or 0.1
 FAULT_REPEAT_S = 1.0  # ECU_FAULT is repeated every second while active (DBC comment)
-HEARTBEAT_TIMEOUT_S = 0.2  # default: no HB_TOOL for longer aborts the lap (DBC comment on TOOL)
 SEND_TIMEOUT_S = 0.1  # a full transmit queue must not stall the ECU for longer
 MAX_WAIT_S = 0.05  # longest sleep in the loop: bounds the reaction time of stop()
 MAX_FRAMES_PER_TURN = 64  # a flooding tool cannot starve the lap
@@ -87,7 +86,7 @@ _ACTIVE_STATES = (LapState.ARMED, LapState.RUNNING)
 _RANGE_SLACK = 0.5e-6
 
 
-class SimEcuError(Exception):
+class SimEcuError(HilTunerError):
     """The ECU cannot be set up as asked (unknown scenario, bad setting, bus will not open)."""
 
 
@@ -117,7 +116,7 @@ def _theta_in_table(theta: tuple[float, ...]) -> bool:
     spec = {t.name: t for t in THETA_TABLE}
     return all(
         spec[name].low - _RANGE_SLACK <= value <= spec[name].high + _RANGE_SLACK
-        for name, value in zip(PARAM_NAMES, theta)
+        for name, value in zip(THETA_NAMES, theta)
     )
 
 
@@ -129,49 +128,6 @@ def _signal_range(msg_name: str, signal: str) -> tuple[float, float]:
 def _clip(value: float, bounds: tuple[float, float]) -> float:
     lo, hi = bounds
     return max(lo, min(value, hi))
-
-
-#: Receive buffer asked of the kernel for a SocketCAN socket. The default (~212 kB, about 270
-#: frames at 100 Hz × 3 telemetry frames) overflows within a second when the process is not
-#: scheduled; on the car PC raise ``net.core.rmem_max`` to allow it without root.
-SOCKETCAN_RCVBUF = 8 * 1024 * 1024
-
-
-def _enlarge_receive_buffer(bus: can.BusABC) -> None:
-    import socket
-
-    sock = getattr(bus, "socket", None)
-    if sock is None:
-        return
-    for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
-        if opt is None:
-            continue
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, opt, SOCKETCAN_RCVBUF)
-            return
-        except OSError:
-            continue  # SO_RCVBUFFORCE needs CAP_NET_ADMIN; SO_RCVBUF is capped by rmem_max
-
-
-def open_bus(interface: str, channel: str, **kwargs: object) -> can.BusABC:
-    """A python-can bus, or :class:`SimEcuError` with a message that says why not.
-
-    SocketCAN sockets get a large receive buffer (:data:`SOCKETCAN_RCVBUF`)."""
-    try:
-        bus = can.Bus(interface=interface, channel=channel, **kwargs)
-        if interface == "socketcan":
-            _enlarge_receive_buffer(bus)
-        return bus
-    except OSError as exc:
-        if exc.errno == errno.EAFNOSUPPORT and interface == "socketcan":
-            raise SimEcuError(
-                f"cannot open socketcan:{channel}: this kernel has no SocketCAN support "
-                "(CONFIG_CAN is not set); use --interface virtual, or run inside the vcan VM "
-                "(tests/vcan/run_vm.sh, see VCAN.md)"
-            ) from None
-        raise SimEcuError(f"cannot open {interface}:{channel}: {exc.strerror or exc}") from None
-    except (can.CanError, ValueError, ImportError) as exc:
-        raise SimEcuError(f"cannot open {interface}:{channel}: {exc}") from None
 
 
 class SimEcu:

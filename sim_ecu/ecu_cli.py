@@ -12,29 +12,29 @@ import signal
 import sys
 import threading
 
-from sim_ecu.argtypes import int_at_least, non_negative_float, positive_float
+from dbc.argtypes import int_at_least, non_negative_float, positive_float
+from dbc.lap_contract import HEARTBEAT_TIMEOUT_S
 
 DESCRIPTION = (
     "Run the simulated controller ECU on a CAN bus: it accepts parameter sets, drives laps of "
     "the chosen scenario on command and streams e_y, e_psi, delta telemetry (hil_tuner.dbc). "
     "Stop it with Ctrl-C or SIGTERM."
 )
-DEFAULT_SCENARIO = "test-vehicle"
-
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The simulated ECU's options (shared by both entry points)."""
-    from sim_ecu.scenarios import SCENARIO_NAMES
+    from sim_ecu.scenarios import SCENARIO_NAMES, TEST_VEHICLE
 
     p.add_argument("--interface", required=True,
                    help="python-can interface, e.g. socketcan (real bus, vcan0/can0) or virtual")
     p.add_argument("--channel", required=True, help="bus channel, e.g. vcan0")
-    p.add_argument("--scenario", default=DEFAULT_SCENARIO,
-                   help=f"plant the ECU drives (default {DEFAULT_SCENARIO}; "
+    p.add_argument("--scenario", default=TEST_VEHICLE,
+                   help=f"plant the ECU drives (default {TEST_VEHICLE}; "
                    f"one of {', '.join(SCENARIO_NAMES).replace('%', '%%')})")
     p.add_argument("--time-scale", type=non_negative_float, default=1.0, metavar="X",
                    help="lap speed: 1 = real time (default), >1 faster, 0 = as fast as possible")
-    p.add_argument("--heartbeat-timeout", type=positive_float, default=0.2, metavar="S",
+    p.add_argument("--heartbeat-timeout", type=positive_float, default=HEARTBEAT_TIMEOUT_S,
+                   metavar="S",
                    help="seconds without a tool heartbeat before the ECU aborts the lap and "
                    "falls back to its safe set (default 0.2)")
     p.add_argument("--bitrate", type=int_at_least(1), default=None,
@@ -94,11 +94,11 @@ def _restore_handlers(previous: dict) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """`python -m sim_ecu`: errors a user can cause are one line on stderr, exit status 2."""
-    from sim_ecu.ecu import SimEcuError
+    from dbc.errors import HilTunerError
 
     args = build_parser().parse_args(argv)
     try:
         return run(args)
-    except SimEcuError as exc:
+    except HilTunerError as exc:
         print(f"sim-ecu: error: {exc}", file=sys.stderr)
         return 2

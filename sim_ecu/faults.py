@@ -19,8 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-#: The telemetry messages of one sample, in sending order.
-TELEMETRY_MESSAGES: tuple[str, ...] = ("TELEM_TRACKING", "TELEM_STEER", "TELEM_PROGRESS")
+from dbc.lap_contract import TELEMETRY_MESSAGES
 
 
 @dataclass(frozen=True)

@@ -24,12 +24,13 @@ from typing import NamedTuple
 
 import numpy as np
 
+from dbc.lap_contract import FAIL_E_Y
+from dbc.theta import validate_theta
 from sim_ecu.controller import (
     ControllerConfig,
     LateralController,
     SpeedController,
     gains_from_theta,
-    validate_theta,
 )
 from sim_ecu.matcher import ReferenceTable, curvature_at, match
 from sim_ecu.planner import plan_speed
@@ -37,9 +38,8 @@ from sim_ecu.scenarios import NOMINAL, PlantEffects, get_scenario
 from sim_ecu.track import TrackSpec, default_track
 from sim_ecu.vehicle import Drivetrain, VehicleParams, derivative_kernel
 from sim_ecu.xp import SCALAR, VEC
-from tuner.objective import DEFAULT_WEIGHTS, cost_rows
+from tuner.objective import DEFAULT_WEIGHTS, SIM_FAILURE_COST, cost_rows
 
-FAIL_E_Y = 3.0
 TRACE_KEYS = ("t", "s", "x", "y", "v", "e_y", "e_psi", "delta")
 
 
@@ -238,7 +238,7 @@ def simulate_laps(
     *,
     effects: PlantEffects = PlantEffects(),
     setup: LapSetup = LapSetup(),
-    failure_cost: float = 0.5,
+    failure_cost: float = SIM_FAILURE_COST,
     weights: tuple[float, float, float] = DEFAULT_WEIGHTS,
     traces: bool = False,
     batch: int = 1024,

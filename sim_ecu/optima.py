@@ -17,6 +17,7 @@ from scipy.stats import qmc
 
 from sim_ecu.lap import simulate_scenario
 from sim_ecu.scenarios import get_scenario
+from tuner.objective import SIM_FAILURE_COST
 
 COMMAND = "hil-tune bench optima"
 
@@ -37,7 +38,7 @@ def dense_optimum(
     n_refine: int = 6,
     maxfev: int = 400,
     seed: int = 0,
-    failure_cost: float = 0.5,
+    failure_cost: float = SIM_FAILURE_COST,
     progress: Callable[[str], None] | None = None,
 ) -> dict:
     """J* and θ* of scenario ``name`` (see the module docstring)."""
@@ -79,6 +80,6 @@ def dense_optimum(
     }
 
 
-def cost_at(name: str, theta, failure_cost: float = 0.5) -> float:
+def cost_at(name: str, theta, failure_cost: float = SIM_FAILURE_COST) -> float:
     """J of one θ on a scenario (for the fidelity-gap table)."""
     return float(_objective(name, failure_cost)(np.atleast_2d(theta))[0])

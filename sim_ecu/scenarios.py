@@ -36,6 +36,10 @@ class Scenario:
     description: str = ""
 
 
+#: The emulated real car: the high fidelity of the demo, the console and ``hil-tune lap``.
+TEST_VEHICLE = "test-vehicle"
+
+
 def _scenarios() -> dict[str, Scenario]:
     n = NOMINAL
     d = {
@@ -51,8 +55,8 @@ def _scenarios() -> dict[str, Scenario]:
         d[f"D+{pct}%"] = Scenario(
             f"D+{pct}%", n.replace(Df=n.Df * f, Dr=n.Dr * f), description=f"D_f, D_r × {f:.2f}"
         )
-    d["test-vehicle"] = Scenario(
-        "test-vehicle",
+    d[TEST_VEHICLE] = Scenario(
+        TEST_VEHICLE,
         n.replace(Bf=n.Bf * 0.94, Br=n.Br * 0.96, Df=n.Df * 0.97, Dr=n.Dr * 0.97),
         PlantEffects(
             actuator_lag=0.06, actuator_rate=0.6, pos_noise=0.02, heading_noise=0.002,

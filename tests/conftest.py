@@ -27,7 +27,7 @@ def long_gc_passes() -> Iterator[list[float]]:
     """A heap whose full collection holds the GIL longer than the ECU's 0.2 s heartbeat watchdog,
     and a full collection every 0.3 s from another thread while the test runs; yields the
     durations of those collections. Code that drives a lap must freeze the heap
-    (:func:`hil_bridge.realtime.freeze_heap`) or the car aborts the lap with HEARTBEAT_LOST."""
+    (:func:`hil_bridge.heap_freeze.freeze_heap`) or the car aborts the lap with HEARTBEAT_LOST."""
     junk: list[list[int]] = []
     pause = 0.0
     while pause < 0.3 and len(junk) < 20_000_000:

@@ -10,7 +10,7 @@ import pytest
 from hil_bridge.cli import main
 from sim_ecu.lap import simulate_laps
 from sim_ecu.scenarios import get_scenario
-from tuner.stage1 import LFDataset
+from tuner.lf_dataset import LFDataset
 
 MANUAL = "0.49,0.42,0.82,0.73,0.32,0.28"
 

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from dbc import AbortReason, Codec, LapState, NackReason, quantise
+from dbc.theta import to_normalised, to_physical
 from hil_bridge.client import (
     AckTimeout,
     EcuClient,
@@ -27,11 +28,10 @@ from hil_bridge.client import (
     ParamRejected,
     SyncEcuClient,
 )
-from hil_bridge.embedded import embedded_car
 from hil_bridge.envelope import Envelope, EnvelopeError
 from hil_bridge.mcap_log import EventKind, McapLogReader, McapLogWriter
 from hil_bridge.recorder import LapRecorder
-from sim_ecu.controller import to_normalised, to_physical
+from hil_bridge.simulated_car import embedded_car
 from sim_ecu.faults import NO_FAULTS, FaultInjection
 from sim_ecu.lap import LapSetup, simulate_laps
 from sim_ecu.scenarios import get_scenario
@@ -292,7 +292,7 @@ def test_sync_client_runs_a_lap_and_aborts_from_another_thread():
 
 
 def test_importing_the_client_does_not_import_torch():
-    code = "import sys, hil_bridge.client, hil_bridge.embedded; print('torch' in sys.modules)"
+    code = "import sys, hil_bridge.client, hil_bridge.simulated_car; print('torch' in sys.modules)"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "False"
 

@@ -24,7 +24,8 @@ from dbc import (
     set_crc,
 )
 from dbc.database import data_id, load_database, message
-from dbc.param_set import PARAM_FRAMES, PARAM_NAMES
+from dbc.param_set import PARAM_FRAMES
+from dbc.theta import THETA_NAMES
 from tuner.objective import cost_terms
 
 THETA = (0.8, 0.05, 0.3, 1.2345678, 0.02, 0.15)
@@ -238,7 +239,7 @@ def test_set_crc_changes_with_any_single_quantum_or_set_id():
     for i in range(len(THETA)):
         bumped = list(THETA)
         bumped[i] = round(bumped[i] + 1e-6, 6)
-        assert set_crc(7, bumped) != base, PARAM_NAMES[i]
+        assert set_crc(7, bumped) != base, THETA_NAMES[i]
 
 
 def test_missing_middle_frame_is_nacked_once_as_incomplete():

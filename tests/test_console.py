@@ -20,17 +20,17 @@ from rich.text import Text
 from scipy.stats import qmc
 
 from dbc import LapCommand, load_database, quantise, set_crc
+from dbc.theta import to_physical
 from hil_bridge.console import ConsoleApp
 from hil_bridge.console.app import lap_picture
 from hil_bridge.console.screens import ConfirmWriteScreen, NoteScreen, QuestionScreen
 from hil_bridge.console.widgets import HistoryTable, LapView, StatusBar
-from hil_bridge.objectives import sim_objective
 from hil_bridge.recorder import Sample
-from sim_ecu.controller import to_physical
+from hil_bridge.sim_objective import sim_objective
 from sim_ecu.lap import simulate_laps
 from sim_ecu.scenarios import get_scenario
+from tuner.lf_dataset import LFDataset
 from tuner.session import Session, SessionConfig
-from tuner.stage1 import LFDataset
 
 CAR = "test-vehicle"
 SIZE = (170, 48)

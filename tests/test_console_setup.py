@@ -21,9 +21,9 @@ from textual.widgets import Button, Input, ProgressBar, Static
 from hil_bridge.console import ConsoleApp
 from hil_bridge.console.screens import MainScreen, SessionSetupScreen, Stage1Screen
 from sim_ecu.lap import simulate_scenario
+from tuner.lf_dataset import LFDataset
 from tuner.objective import DEFAULT_WEIGHTS
 from tuner.session import MANUAL_THETA, Session, SessionConfig
-from tuner.stage1 import LFDataset
 
 LF_DIR = Path(__file__).resolve().parents[1] / "bench" / "results" / "lf"
 STUDY1 = LF_DIR / "study1_seed0.json"

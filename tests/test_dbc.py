@@ -20,7 +20,8 @@ from dbc.database import (
     load_database,
     message,
 )
-from dbc.param_set import PARAM_FRAMES, PARAM_NAMES
+from dbc.param_set import PARAM_FRAMES
+from dbc.theta import THETA_NAMES
 
 CANTOOLS = Path(sys.executable).with_name("cantools")
 
@@ -104,7 +105,7 @@ def test_parameter_signals_cover_0_to_4_at_1e_minus_6():
             assert (2**sig.length - 1) * sig.scale >= 4.0
             assert sig.unit and sig.comment
             seen.append(p)
-    assert tuple(seen) == PARAM_NAMES
+    assert tuple(seen) == THETA_NAMES
 
 
 def test_enumerations_of_status_messages():
@@ -144,3 +145,17 @@ def test_worst_case_frame_bits_and_bus_load():
     # the figure documented in the DBC's header comment is the computed one
     text = dbc_path().read_text(encoding="cp1252")
     assert f"{100 * load:.2f} % of 500 kbit/s" in text
+
+
+def test_the_lap_contract_matches_the_dbc():
+    from dbc.lap_contract import DT, HEARTBEAT_TIMEOUT_S, TELEMETRY_MESSAGES
+    from dbc.theta import THETA_NAMES
+
+    db = load_database()
+    ten_ms = [m.name for m in db.messages if m.cycle_time and m.cycle_time / 1000.0 == DT]
+    assert sorted(ten_ms) == sorted(TELEMETRY_MESSAGES)  # one sample = those frames, every DT
+    tool = db.get_node_by_name("TOOL").comment
+    assert f"more than {HEARTBEAT_TIMEOUT_S * 1000:.0f} ms (the default" in tool
+    carried = [s for name, _ in PARAM_FRAMES for s in message(name).signal_tree
+               if s not in ("set_id", "e2e_crc", "e2e_counter")]
+    assert tuple(carried) == THETA_NAMES  # the ECU maps DBC values onto the table by position

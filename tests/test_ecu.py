@@ -34,11 +34,10 @@ from dbc import (
     quantise,
     set_crc,
 )
-from dbc.param_set import PARAM_NAMES
-from sim_ecu.controller import THETA_NAMES, to_normalised, to_physical
-from sim_ecu.ecu import SAFE_THETA, SAFE_THETA_NORMALISED, SimEcu
+from dbc.theta import SAFE_THETA_NORMALISED, THETA_NAMES, to_normalised, to_physical
+from sim_ecu.ecu import SAFE_THETA, SimEcu
 from sim_ecu.faults import FaultInjection, SampleSelection
-from sim_ecu.lap import simulate_laps
+from sim_ecu.lap import simulate_laps, simulate_scenario
 from sim_ecu.scenarios import get_scenario
 from tuner.objective import lap_cost
 
@@ -418,9 +417,15 @@ def test_heartbeat_loss_aborts_applies_the_safe_set_and_reports_the_fault(rig):
     assert status["reason"] == LapReason.NO_CONFIRMED_SET
 
 
-def test_safe_set_is_the_documented_nominal_theta():
-    assert SAFE_THETA == pytest.approx(physical(SAFE_THETA_NORMALISED), abs=1e-6)
-    assert THETA_NAMES == PARAM_NAMES  # the ECU maps DBC values onto the table by position
+def test_safe_set_travels_unchanged_and_drives_a_lap():
+    # what the ECU applies is exactly what a tool writing the contract's safe θ would get back
+    frames = param_set_frames(Codec(), SAFE_THETA, 1)
+    decoded = {k: v for f in frames for k, v in Codec().decode(f)[1].items() if k in THETA_NAMES}
+    assert tuple(decoded[n] for n in THETA_NAMES) == SAFE_THETA
+    assert max(abs(a - b) for a, b in zip(SAFE_THETA, physical(SAFE_THETA_NORMALISED))) <= 0.5e-6
+    # a fallback set must be able to drive: it completes a lap on the nominal and emulated car
+    for scenario in ("nominal", "test-vehicle"):
+        assert simulate_scenario(np.array([SAFE_THETA_NORMALISED]), scenario).completed[0]
 
 
 # -- fault injection ------------------------------------------------------------------------------

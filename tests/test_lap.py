@@ -5,7 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from sim_ecu.controller import THETA_TABLE, to_normalised, to_physical, validate_theta
+from dbc.theta import THETA_TABLE, to_normalised, to_physical, validate_theta
 from sim_ecu.lap import simulate_laps
 from sim_ecu.scenarios import NOMINAL, SCENARIOS, get_scenario, vehicle_params
 from tuner.objective import lap_cost

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from dbc import quantise
+from dbc.theta import to_normalised, to_physical
 from hil_bridge.cli import main
 from hil_bridge.mcap_log import EventKind, McapLogReader
-from sim_ecu.controller import to_normalised, to_physical
 from sim_ecu.ecu import SimEcu
 from sim_ecu.lap import simulate_laps
 from sim_ecu.scenarios import get_scenario

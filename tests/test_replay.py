@@ -15,12 +15,12 @@ from hypothesis import strategies as st
 
 from hil_bridge.cli import main
 from hil_bridge.client import EcuClient
-from hil_bridge.embedded import embedded_car
 from hil_bridge.mcap_log import McapLogReader, McapLogWriter
 from hil_bridge.replay import ReplayError, replay_file
+from hil_bridge.simulated_car import embedded_car
+from tuner.lf_dataset import LFDataset
 from tuner.objective import cost_terms
 from tuner.session import Session, SessionConfig
-from tuner.stage1 import LFDataset
 
 GOOD = [0.5, 0.1, 0.5, 0.5, 0.3, 0.05]  # completes a test-vehicle lap
 FAILING = [0.5] * 6
@@ -127,7 +127,7 @@ def test_log_of_a_killed_writer_replays_what_was_flushed(tmp_path):
 import asyncio, os, signal, threading
 from hil_bridge.mcap_log import McapLogWriter
 from hil_bridge.client import EcuClient
-from hil_bridge.embedded import embedded_car
+from hil_bridge.simulated_car import embedded_car
 async def go():
     with embedded_car("test-vehicle", 10.0, heartbeat_timeout=1.0) as car:
         log = McapLogWriter({str(path)!r})

@@ -17,9 +17,9 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from tuner.lf_dataset import LFDataset
 from tuner.objective import CostTerms
 from tuner.session import CSV_COLUMNS, MANUAL_THETA, Session, SessionConfig, SessionError
-from tuner.stage1 import LFDataset
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from hil_bridge.cli import main
+from tuner.lf_dataset import LFDataset
 from tuner.session import Session, SessionConfig
-from tuner.stage1 import LFDataset
 
 ROOT = Path(__file__).resolve().parents[1]
 

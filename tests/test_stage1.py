@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 import torch
 
+from tuner.lf_dataset import LFDataset, LFDatasetError
 from tuner.objective import DEFAULT_WEIGHTS
-from tuner.stage1 import LFDataset, LFDatasetError, run_stage1
+from tuner.stage1 import run_stage1
 
 torch.set_num_threads(1)
 CENTRE = np.array([0.3, 0.7])

@@ -15,6 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 
 DEFAULT_WEIGHTS: tuple[float, float, float] = (1.0, 3.0, 0.03)
+#: J of a failed lap: in the simulation studies (the paper's 0.5) and on the car (a session's
+#: default). Conservatively above the J of any completed lap.
+SIM_FAILURE_COST = 0.5
+CAR_FAILURE_COST = 1.0
 
 
 @dataclass(frozen=True)
@@ -38,6 +42,13 @@ def second_difference(delta: np.ndarray, dt: float) -> np.ndarray:
     return (d[..., 2:] - 2.0 * d[..., 1:-1] + d[..., :-2]) / (dt * dt)
 
 
+def weighted_cost(e_y_rms, e_psi_rms, ddelta_rms,
+                  weights: tuple[float, float, float] = DEFAULT_WEIGHTS):
+    """J from its three RMS terms (floats or arrays): ``w1·e_y + w2·e_ψ + w3·δ̈``."""
+    w1, w2, w3 = (float(w) for w in weights)
+    return w1 * e_y_rms + w2 * e_psi_rms + w3 * ddelta_rms
+
+
 def cost_rows(
     e_y: np.ndarray,
     e_psi: np.ndarray,
@@ -50,10 +61,9 @@ def cost_rows(
     The batch simulator scores its laps with this in groups of equal N; :func:`cost_terms` is the
     same computation on one lap.
     """
-    w1, w2, w3 = (float(w) for w in weights)
     ey, ep = _rms(np.asarray(e_y, dtype=float)), _rms(np.asarray(e_psi, dtype=float))
     dd = _rms(second_difference(delta, dt))
-    return w1 * ey + w2 * ep + w3 * dd, ey, ep, dd
+    return weighted_cost(ey, ep, dd, weights), ey, ep, dd
 
 
 def cost_terms(

@@ -1,11 +1,37 @@
-"""The record of one proposal — torch-free, so that the session engine and the console can hold
-(and unpickle, from a worker process) proposals without importing torch."""
+"""What a proposal is asked with and what it answers — torch-free, so that the session engine
+and the console can hold (and unpickle, from a worker process) both without importing torch."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+
+
+@dataclass(frozen=True)
+class ProposalRequest:
+    """Everything a proposer is called with for trial ``number``: the model's training data and
+    options, and the seed. One rule for the session and the console's background fit, so the
+    fit the worker precomputes is exactly the one the session asks for."""
+
+    number: int
+    X_lf: np.ndarray
+    Y_lf: np.ndarray
+    X_hf: np.ndarray
+    Y_hf: np.ndarray
+    kind: str
+    acquisition: str
+    seed: int
+
+    @property
+    def data(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        return self.X_lf, self.Y_lf, self.X_hf, self.Y_hf
+
+    @property
+    def options(self) -> dict[str, Any]:
+        """The proposer's keyword arguments."""
+        return {"kind": self.kind, "acquisition": self.acquisition, "seed": self.seed}
 
 
 @dataclass

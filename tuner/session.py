@@ -45,8 +45,8 @@ from typing import Any, Self
 import numpy as np
 
 from tuner import store
-from tuner.objective import DEFAULT_WEIGHTS, check_weights
-from tuner.proposal import Proposal
+from tuner.objective import DEFAULT_WEIGHTS, check_weights, weighted_cost
+from tuner.proposal import Proposal, ProposalRequest
 from tuner.session_records import (
     MANUAL_THETA,
     THETA_DIM,
@@ -406,6 +406,16 @@ class Session:
         Y_hf = np.array([r["model_cost"] for r in rows], dtype=float)
         return lf[0], lf[1], X_hf, Y_hf
 
+    def proposal_request(self) -> ProposalRequest:
+        """What the next proposal is computed from: the training data, the model options, and
+        the seed ``config.seed + n`` of trial n. :meth:`propose` calls the proposer with exactly
+        this; a caller that precomputes the proposal elsewhere (the console's worker process)
+        must use it too."""
+        X_lf, Y_lf, X_hf, Y_hf = self.training_data()
+        number = self._next_number()
+        return ProposalRequest(number, X_lf, Y_lf, X_hf, Y_hf, kind=self.config.model_kind,
+                               acquisition=self.config.acquisition, seed=self.config.seed + number)
+
     def propose(self) -> Trial:
         """The next θ to drive, committed as ``pending`` before it is returned.
 
@@ -421,23 +431,13 @@ class Session:
                 f"trial {open_trial.number} ({open_trial.kind}) is {open_trial.status}: "
                 "tell its outcome (or abandon it) before the next proposal"
             )
-        X_lf, Y_lf, X_hf, Y_hf = self.training_data()
-        number = self._next_number()
-        seed = self.config.seed + number
-        p = self._proposer(
-            X_lf,
-            Y_lf,
-            X_hf,
-            Y_hf,
-            kind=self.config.model_kind,
-            acquisition=self.config.acquisition,
-            seed=seed,
-        )
+        req = self.proposal_request()
+        p = self._proposer(*req.data, **req.options)
         theta = as_theta(p.theta, "proposer returned")
         with store.transaction(conn):
             return self._insert(
                 conn,
-                number=number,
+                number=req.number,
                 kind="proposal",
                 theta=json.dumps(list(theta)),
                 status="pending",
@@ -446,7 +446,7 @@ class Session:
                 acq_value=opt_float(p.acq_value),
                 rho=opt_float(p.rho),
                 model_kind=p.kind,
-                seed=seed,
+                seed=req.seed,
                 fit_seconds=opt_float(p.fit_seconds),
                 acq_seconds=opt_float(p.acq_seconds),
             )
@@ -549,7 +549,7 @@ class Session:
             if cost_v is None:
                 raise SessionError("a completed lap needs its cost J")
             if term_v is not None:
-                expected = sum(w * t for w, t in zip(self.config.weights, term_v))
+                expected = weighted_cost(*term_v, self.config.weights)
                 if not math.isclose(expected, cost_v, rel_tol=1e-6, abs_tol=1e-9):
                     raise SessionError(
                         f"J={cost_v:.6g} does not match the session weights {self.config.weights} "

@@ -17,12 +17,13 @@ from typing import Any
 
 import numpy as np
 
-from tuner.objective import DEFAULT_WEIGHTS, check_weights
+from dbc.theta import SAFE_THETA_NORMALISED, THETA_TABLE
+from tuner.objective import CAR_FAILURE_COST, DEFAULT_WEIGHTS, check_weights
 from tuner.store import SessionError
 
-THETA_DIM = 6
-#: The paper's manually tuned θ (normalised), the default manual baseline.
-MANUAL_THETA: tuple[float, ...] = (0.49, 0.42, 0.82, 0.73, 0.32, 0.28)
+THETA_DIM = len(THETA_TABLE)
+#: The default manual baseline: the ECU's built-in safe set, a conservative manual tuning.
+MANUAL_THETA: tuple[float, ...] = SAFE_THETA_NORMALISED
 MODEL_KINDS = ("sfgp", "ar1", "nargp")
 ACQUISITIONS = ("logei", "ei")
 
@@ -84,7 +85,7 @@ class SessionConfig:
     scenario: str | None = None
     envelope: dict[str, Any] | None = None
     weights: tuple[float, float, float] = DEFAULT_WEIGHTS
-    failure_cost: float = 1.0
+    failure_cost: float = CAR_FAILURE_COST
     manual_theta: tuple[float, ...] = MANUAL_THETA
     model_kind: str = "ar1"
     acquisition: str = "logei"

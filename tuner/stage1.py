@@ -12,145 +12,20 @@ one θ sequence. The objective is a plain callable (the tuner never imports the 
 
 from __future__ import annotations
 
-import json
-import math
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from importlib import metadata
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from tuner.lf_dataset import LFDataset, LFDatasetError
 from tuner.objective import DEFAULT_WEIGHTS, check_weights
 
-FORMAT = "hil-tuner.lf-dataset"
-FORMAT_VERSION = 1
-ROW_KINDS = ("init", "ipv", "ei")
 REQUIRED_KEYS = ("cost", "completed")
 
 Objective = Callable[[np.ndarray], dict[str, np.ndarray]]
 Progress = Callable[[int, int, dict[str, Any]], None]
-
-
-class LFDatasetError(ValueError):
-    """An LF data set file or an objective's output is not usable; the message says why."""
-
-
-@dataclass
-class LFDataset:
-    """The stage-1 result: every simulated run, in order, with how it was chosen."""
-
-    theta: np.ndarray  # [n, d] in [0,1]
-    cost: np.ndarray  # [n]
-    completed: np.ndarray  # [n] bool
-    terms: dict[str, np.ndarray] = field(default_factory=dict)  # other per-run outputs, [n] each
-    scenario: str | None = None
-    seed: int | None = None
-    acquisition: list[str] = field(default_factory=list)  # per row: "init" | "ipv" | "ei"
-    versions: dict[str, str] = field(default_factory=dict)
-    #: the J weights the costs were computed with (files older than this field: the defaults)
-    weights: tuple[float, float, float] = DEFAULT_WEIGHTS
-
-    def __len__(self) -> int:
-        return int(self.theta.shape[0])
-
-    def best(self) -> tuple[np.ndarray, float]:
-        """θ and cost of the lowest-cost run."""
-        i = int(np.argmin(self.cost))
-        return self.theta[i].copy(), float(self.cost[i])
-
-    def to_json(self) -> dict[str, Any]:
-        return {
-            "format": FORMAT,
-            "format_version": FORMAT_VERSION,
-            "scenario": self.scenario,
-            "seed": self.seed,
-            "weights": list(self.weights),
-            "versions": self.versions,
-            "theta": self.theta.tolist(),
-            "cost": self.cost.tolist(),
-            "completed": self.completed.astype(bool).tolist(),
-            "acquisition": list(self.acquisition),
-            "terms": {k: [_finite_or_none(x) for x in v] for k, v in self.terms.items()},
-        }
-
-    def save(self, path: str | Path) -> None:
-        """Write as JSON (written to a temporary file first, so a crash never leaves half a file)."""
-        path = Path(path)
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(self.to_json(), indent=1))
-        tmp.replace(path)
-
-    @classmethod
-    def load(cls, path: str | Path) -> LFDataset:
-        """Read a file written by ``save``; LFDatasetError names the problem if it is malformed."""
-        path = Path(path)
-        try:
-            raw = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise LFDatasetError(f"LF data set {path} does not exist") from None
-        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-            raise LFDatasetError(f"LF data set {path} is not readable JSON: {exc}") from None
-        return cls.from_json(raw, source=str(path))
-
-    @classmethod
-    def from_json(cls, raw: Any, source: str = "LF data set") -> LFDataset:
-        def bad(why: str) -> LFDatasetError:
-            return LFDatasetError(f"{source}: {why}")
-
-        if not isinstance(raw, dict) or raw.get("format") != FORMAT:
-            raise bad(f'not an LF data set (expected "format": "{FORMAT}")')
-        if raw.get("format_version") != FORMAT_VERSION:
-            raise bad(f"unsupported format_version {raw.get('format_version')!r}")
-        try:
-            theta = np.asarray(raw["theta"], dtype=np.float64)
-            cost = np.asarray(raw["cost"], dtype=np.float64)
-            completed = np.asarray(raw["completed"], dtype=bool)
-            terms = {
-                str(k): np.asarray([math.nan if x is None else x for x in v], dtype=np.float64)
-                for k, v in raw.get("terms", {}).items()
-            }
-            acquisition = [str(a) for a in raw["acquisition"]]
-        except KeyError as exc:
-            raise bad(f"missing field {exc.args[0]!r}") from None
-        except (TypeError, ValueError) as exc:
-            raise bad(f"a field has the wrong type or shape ({exc})") from None
-        n = cost.shape[0] if cost.ndim == 1 else -1
-        if theta.ndim != 2 or theta.shape[0] != n or n < 1:
-            raise bad("theta must be [n, d] and cost [n] with the same n >= 1")
-        if not (np.isfinite(theta).all() and np.isfinite(cost).all()):
-            raise bad("theta and cost must be finite numbers")
-        if theta.min() < 0.0 or theta.max() > 1.0:
-            raise bad("theta must be normalised to [0, 1]")
-        if completed.shape != (n,) or len(acquisition) != n:
-            raise bad("completed and acquisition must have one entry per run")
-        if any(a not in ROW_KINDS for a in acquisition):
-            raise bad(f"acquisition entries must be one of {ROW_KINDS}")
-        if any(v.shape != (n,) for v in terms.values()):
-            raise bad("every term must have one value per run")
-        seed = raw.get("seed")
-        try:
-            weights = check_weights(raw.get("weights", DEFAULT_WEIGHTS))
-        except ValueError as exc:
-            raise bad(str(exc)) from None
-        return cls(
-            theta=theta,
-            cost=cost,
-            completed=completed,
-            terms=terms,
-            scenario=raw.get("scenario"),
-            seed=None if seed is None else int(seed),
-            acquisition=acquisition,
-            versions={str(k): str(v) for k, v in raw.get("versions", {}).items()},
-            weights=weights,
-        )
-
-
-def _finite_or_none(x: float) -> float | None:
-    """JSON has no NaN/inf: a term that could not be computed (e.g. a failed lap) is null."""
-    return float(x) if math.isfinite(x) else None
 
 
 def library_versions() -> dict[str, str]:

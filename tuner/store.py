@@ -25,6 +25,8 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from dbc.errors import HilTunerError
+
 APP_ID = "hil-tuner-session"
 SCHEMA_VERSION = 1
 
@@ -73,7 +75,7 @@ CREATE TABLE trials (
 """
 
 
-class SessionError(ValueError):
+class SessionError(HilTunerError, ValueError):
     """A session file or call the user can fix (wrong file, newer schema, wrong order of calls)."""
 
 

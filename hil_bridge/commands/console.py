@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from dbc.argtypes import non_negative_float
 from hil_bridge.errors import UserError
-from sim_ecu.argtypes import non_negative_float
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,7 +25,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--channel", help="channel of that bus (e.g. can0)")
     p.add_argument("--time-scale", type=non_negative_float, default=1.0, metavar="X",
                    help="embedded car only: lap speed-up (1 = real time, 0 = as fast as possible)")
-    p.add_argument("--scenario", default="test-vehicle",
+    p.add_argument("--scenario", default=None,
                    help="embedded car only: the simulated car (default test-vehicle)")
     p.set_defaults(func=run)
 
@@ -37,7 +37,10 @@ def check_args(args: argparse.Namespace) -> Path:
     if (args.interface is None) != (args.channel is None):
         raise UserError("--interface and --channel go together (or give neither for the "
                         "embedded simulated car)")
-    check_scenario(args.scenario)
+    if args.scenario is not None:
+        if args.interface is not None:
+            raise UserError("--scenario applies only to the embedded simulated car (no --interface)")
+        check_scenario(args.scenario)
     path = Path(args.session)
     if path.exists() and not path.is_file():
         raise UserError(f"--session {path} is not a file")

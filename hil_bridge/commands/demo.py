@@ -5,8 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from dbc.argtypes import int_at_least, non_negative_float
 from hil_bridge.cliargs import print_json
-from sim_ecu.argtypes import int_at_least, non_negative_float
 
 
 def register(sub: argparse._SubParsersAction) -> None:

@@ -16,6 +16,7 @@ import argparse
 import sys
 from contextlib import ExitStack
 
+from dbc.argtypes import int_at_least, non_negative_float, positive_float
 from hil_bridge.cliargs import (
     add_theta_arg,
     check_scenario,
@@ -25,9 +26,7 @@ from hil_bridge.cliargs import (
     writable_path,
 )
 from hil_bridge.errors import UserError
-from sim_ecu.argtypes import int_at_least, non_negative_float, positive_float
-
-DEFAULT_FAILURE_COST = 1.0  # J of a failed lap on the car (DESIGN: 1.0 on the car)
+from tuner.objective import CAR_FAILURE_COST
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -55,8 +54,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="give up (and abort) if the lap has not ended after this many s")
     p.add_argument("--max-lost", type=int_at_least(0), default=0,
                    help="telemetry samples a lap may lose and still be scored (default 0)")
-    p.add_argument("--failure-cost", type=non_negative_float, default=DEFAULT_FAILURE_COST,
-                   help=f"cost reported for a failed lap (default {DEFAULT_FAILURE_COST})")
+    p.add_argument("--failure-cost", type=positive_float, default=CAR_FAILURE_COST,
+                   help=f"cost reported for a failed lap (default {CAR_FAILURE_COST:g})")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=run)
 
@@ -70,11 +69,11 @@ def _check_args(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from dbc.bus import open_bus
     from hil_bridge.client import AckTimeout, ParamRejected, SyncEcuClient
-    from hil_bridge.embedded import DEFAULT_SCENARIO, open_bus, open_embedded_bus
     from hil_bridge.envelope import Envelope, EnvelopeError, EnvelopeSpecError
+    from hil_bridge.heap_freeze import freeze_heap
     from hil_bridge.mcap_log import McapLogWriter
-    from hil_bridge.realtime import freeze_heap
 
     _check_args(args)
     theta = parse_theta(args.theta)
@@ -83,11 +82,13 @@ def run(args: argparse.Namespace) -> int:
     except EnvelopeSpecError as exc:
         raise UserError(f"--envelope: {exc}") from None
     log_path = writable_path(args.log, "--log") if args.log else None
-    scenario = check_scenario(args.scenario or DEFAULT_SCENARIO)
     time_scale = args.time_scale if args.time_scale is not None else 0.0
 
     with ExitStack() as stack:
         if args.interface is None:
+            from hil_bridge.simulated_car import DEFAULT_SCENARIO, open_embedded_bus
+
+            scenario = check_scenario(args.scenario or DEFAULT_SCENARIO)
             bus = stack.enter_context(open_embedded_bus(scenario, time_scale))
             where = f"simulated {scenario} (time scale {time_scale:g})"
         else:

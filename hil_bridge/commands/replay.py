@@ -5,9 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 
+from dbc.argtypes import int_at_least
 from hil_bridge.cliargs import parse_weights_arg, print_json
 from hil_bridge.errors import UserError
-from sim_ecu.argtypes import int_at_least
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _import(session_path: str, log: str, laps) -> list[int]:
-    from hil_bridge.workflow import import_replayed_lap
+    from hil_bridge.stage2 import import_replayed_lap
     from tuner.session import Session, SessionError
 
     try:

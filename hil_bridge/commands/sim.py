@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from dbc.argtypes import positive_float
 from hil_bridge.cliargs import (
     add_theta_arg,
     check_scenario,
@@ -13,7 +14,7 @@ from hil_bridge.cliargs import (
     theta_table_help,
     writable_path,
 )
-from sim_ecu.argtypes import non_negative_float
+from tuner.objective import SIM_FAILURE_COST
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -29,7 +30,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     add_theta_arg(p)
     p.add_argument("--scenario", default="nominal", help="plant to simulate (default: nominal)")
-    p.add_argument("--failure-cost", type=non_negative_float, default=0.5, help="J of a failed lap (default 0.5)")
+    p.add_argument("--failure-cost", type=positive_float, default=SIM_FAILURE_COST,
+                   help=f"J of a failed lap (default {SIM_FAILURE_COST:g})")
     p.add_argument("--weights", help="cost weights w1,w2,w3 (default 1,3,0.03)")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.add_argument("--traces", metavar="F.npz", help="save traces t,s,x,y,v,e_y,e_psi,delta")

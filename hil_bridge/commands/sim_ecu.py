@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import argparse
 
-from hil_bridge.errors import UserError
-
 
 def register(sub: argparse._SubParsersAction) -> None:
     from sim_ecu.ecu_cli import DESCRIPTION, add_arguments
@@ -18,10 +16,6 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sim_ecu.ecu import SimEcuError
     from sim_ecu.ecu_cli import run as run_ecu
 
-    try:
-        return run_ecu(args)
-    except SimEcuError as exc:
-        raise UserError(str(exc)) from None
+    return run_ecu(args)  # its errors are HilTunerErrors: the CLI prints them as one line

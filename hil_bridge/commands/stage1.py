@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import argparse
 
+from dbc.argtypes import int_at_least, positive_float
 from hil_bridge.cliargs import check_scenario, parse_weights_arg, print_json, writable_path
-from sim_ecu.argtypes import int_at_least, non_negative_float
+from tuner.objective import SIM_FAILURE_COST
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -21,8 +22,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ipv", type=int_at_least(0), default=40, help="IPV runs (default 40)")
     p.add_argument("--ei", type=int_at_least(0), default=40, help="EI runs (default 40)")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--failure-cost", type=non_negative_float, default=0.5,
-                   help="J of a failed run (default 0.5)")
+    p.add_argument("--failure-cost", type=positive_float, default=SIM_FAILURE_COST,
+                   help=f"J of a failed run (default {SIM_FAILURE_COST:g})")
     p.add_argument("--weights", help="cost weights w1,w2,w3 (default 1,3,0.03); a session takes "
                    "the set only if its weights are the same")
     p.add_argument("--json", action="store_true", help="print a summary as JSON")
@@ -30,8 +31,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil_bridge.objectives import sim_objective
     from hil_bridge.progress import ProgressLine
+    from hil_bridge.sim_objective import sim_objective
     from tuner.objective import DEFAULT_WEIGHTS
     from tuner.stage1 import run_stage1
 

@@ -3,7 +3,7 @@
 What a key does depends on where the trial stands; :meth:`ConsoleApp.check_action` is the one
 place that says which keys are live (the footer shows every key always, dimmed when not live).
 The steps themselves — write θ, drive a lap, tell the outcome, resolve an abort — are
-:mod:`hil_bridge.workflow`'s, shared with the headless demo.
+:mod:`hil_bridge.stage2`'s, shared with the headless demo.
 
 Threads: Textual's event loop runs the UI and every session call (SQLite connections stay in
 the thread that opened them). The ECU client runs on a loop of its own
@@ -27,6 +27,7 @@ from textual.app import App
 from textual.binding import Binding
 from textual.worker import WorkerCancelled, WorkerFailed
 
+from dbc.lap_contract import DT
 from hil_bridge.console.background import BackgroundClient, PrecomputedProposer
 from hil_bridge.console.screens import (
     BaselineScreen,
@@ -47,13 +48,12 @@ from hil_bridge.console.widgets import (
     ProposalPanel,
     StatusBar,
 )
-from hil_bridge.objectives import LF_SCENARIO
-from hil_bridge.realtime import freeze_heap
-from hil_bridge.recorder import DT, Sample
+from hil_bridge.heap_freeze import freeze_heap
+from hil_bridge.recorder import Sample
+from hil_bridge.sim_objective import LF_SCENARIO
 from tuner.objective import cost_terms
 from tuner.session import Session, SessionConfig, SessionError, Trial
 
-DEFAULT_SCENARIO = "test-vehicle"
 LIVE_REFRESH_S = 0.25  # live lap view; plotext renders in Python, so not faster
 STATUS_REFRESH_S = 0.5
 WORKER_START_TIMEOUT_S = 60.0
@@ -100,18 +100,20 @@ class ConsoleApp(App):
         interface: str | None = None,
         channel: str | None = None,
         time_scale: float = 1.0,
-        scenario: str = DEFAULT_SCENARIO,
+        scenario: str | None = None,
         log_dir: str | Path | None = None,
         stage1_init: int = 8,
         car_options: Mapping[str, Any] | None = None,
     ) -> None:
-        """``car_options`` go to :func:`hil_bridge.embedded.embedded_car` (tests relax its
-        heartbeat watchdog on a loaded machine); they need the embedded car."""
+        """``scenario`` and ``car_options`` are for the embedded car (default: its
+        :data:`~hil_bridge.simulated_car.DEFAULT_SCENARIO`); ``car_options`` go to
+        :func:`hil_bridge.simulated_car.embedded_car` (tests relax its heartbeat watchdog on a
+        loaded machine)."""
         super().__init__()
         if (interface is None) != (channel is None):
             raise ValueError("give both interface and channel, or neither (embedded car)")
-        if car_options and interface is not None:
-            raise ValueError("car options are for the embedded car, not a real bus")
+        if (car_options or scenario) and interface is not None:
+            raise ValueError("scenario and car options are for the embedded car, not a real bus")
         if not (time_scale >= 0 and math.isfinite(time_scale)):
             raise ValueError(f"time scale must be a finite number >= 0, got {time_scale}")
         self.session_path = Path(session_path)
@@ -209,8 +211,8 @@ class ConsoleApp(App):
         self.run_worker(self._connect(), name="connect", group="bus")
 
     async def _connect(self) -> None:
+        from dbc.errors import HilTunerError
         from hil_bridge.envelope import Envelope, EnvelopeSpecError
-        from hil_bridge.errors import UserError
 
         assert self.session is not None
         try:
@@ -227,13 +229,14 @@ class ConsoleApp(App):
         self.connect_text = "connecting…"
         try:
             if self.interface is None:
-                from hil_bridge.embedded import open_embedded_bus
+                from hil_bridge.simulated_car import DEFAULT_SCENARIO, open_embedded_bus
 
+                self.scenario = self.scenario or DEFAULT_SCENARIO
                 bus = self._resources.enter_context(
                     open_embedded_bus(scenario=self.scenario, time_scale=self.time_scale,
                                       **self.car_options))
             else:
-                from hil_bridge.embedded import open_bus
+                from dbc.bus import open_bus
 
                 bus = open_bus(self.interface, self.channel)
                 self._resources.callback(bus.shutdown)
@@ -241,7 +244,7 @@ class ConsoleApp(App):
             client = BackgroundClient(bus, envelope=envelope)
             self._client_to_close = client
             await client.start()
-        except UserError as exc:
+        except HilTunerError as exc:
             self.connect_text = f"failed ({exc})"
             self.report_error(f"cannot connect to the ECU: {exc}")
             return
@@ -252,7 +255,7 @@ class ConsoleApp(App):
 
     async def _disconnect(self) -> None:
         """Close the client (it aborts a running lap), the lap log, the bus, the session."""
-        from hil_bridge.workflow import detach_lap_log
+        from hil_bridge.stage2 import detach_lap_log
 
         client, self.client, self._client_to_close = self._client_to_close, None, None
         if client is not None:
@@ -311,14 +314,11 @@ class ConsoleApp(App):
         try:
             pending = next((t for t in session.trials() if t.status == "pending"), None)
             if pending is None:
-                data = session.training_data()
-                number = max((t.number for t in session.trials()), default=0) + 1
-                cfg = session.config
-                self.ack_text = f"fitting {cfg.model_kind} on {len(data[1])} LF + {len(data[3])} " \
+                req = session.proposal_request()
+                self.ack_text = f"fitting {req.kind} on {len(req.Y_lf)} LF + {len(req.Y_hf)} " \
                                 "real laps…"
                 self.show_ecu()
-                await self._proposer.prepare(*data, kind=cfg.model_kind,
-                                             acquisition=cfg.acquisition, seed=cfg.seed + number)
+                await self._proposer.prepare(*req.data, **req.options)
             self._new_trial(session.propose())
         except (SessionError, ValueError, RuntimeError, ArithmeticError) as exc:
             self.report_error(f"no proposal: {exc}")
@@ -362,7 +362,7 @@ class ConsoleApp(App):
 
         from hil_bridge.client import ClientStateError, ParamWriteError
         from hil_bridge.envelope import EnvelopeError
-        from hil_bridge.workflow import write_trial
+        from hil_bridge.stage2 import write_trial
 
         self.confirmed = None
         self.ack_text = Text(f"writing trial {trial.number}…", style="yellow")
@@ -395,7 +395,7 @@ class ConsoleApp(App):
         import can
 
         from hil_bridge.client import ClientStateError, NoConfirmedSet
-        from hil_bridge.workflow import drive_trial, lap_log_path
+        from hil_bridge.stage2 import drive_trial, lap_log_path
 
         session = self.session
         assert session is not None
@@ -453,7 +453,7 @@ class ConsoleApp(App):
                              lambda note: note and self._resolve(as_failure=False, note=note))
 
     def _resolve(self, *, as_failure: bool, note: str | None) -> None:
-        from hil_bridge.workflow import resolve_abort
+        from hil_bridge.stage2 import resolve_abort
 
         if self.unresolved is None or self.session is None:
             return
@@ -515,7 +515,7 @@ class ConsoleApp(App):
         """Runs in a thread: simulations and GP fits; the UI hears of each run."""
         import torch
 
-        from hil_bridge.objectives import sim_objective
+        from hil_bridge.sim_objective import sim_objective
         from tuner.stage1 import run_stage1
 
         torch.set_num_threads(1)
@@ -535,7 +535,7 @@ class ConsoleApp(App):
         self.call_from_thread(self._lf_ready, lf)
 
     def action_load_lf(self) -> None:
-        from tuner.stage1 import LFDataset, LFDatasetError
+        from tuner.lf_dataset import LFDataset, LFDatasetError
 
         screen = self.screen
         if not isinstance(screen, Stage1Screen):

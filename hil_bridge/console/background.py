@@ -37,7 +37,7 @@ _HANDOVER_TIMEOUT_S = 2.0
 
 class BackgroundClient:
     """An :class:`~hil_bridge.client.EcuClient` on its own loop thread, awaitable from another
-    loop. Offers what :mod:`hil_bridge.workflow` and the console use: ``write_params``,
+    loop. Offers what :mod:`hil_bridge.stage2` and the console use: ``write_params``,
     ``run_lap``, ``abort``, ``log``, ``health``, ``confirmed``. ``on_sample`` callbacks of
     ``run_lap`` run in the client's thread. Cancelling an awaiting ``run_lap`` cancels the lap
     (the client then aborts it with reason SHUTDOWN)."""
@@ -90,7 +90,7 @@ class BackgroundClient:
     @log.setter
     def log(self, writer: Any) -> None:
         """Swap the MCAP log between two frames of the client's loop, so that a log closed right
-        after the swap (``workflow.detach_lap_log``) is never written to again."""
+        after the swap (``stage2.detach_lap_log``) is never written to again."""
 
         async def swap() -> None:
             self.client.log = writer

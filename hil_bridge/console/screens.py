@@ -22,6 +22,7 @@ from textual.screen import ModalScreen, Screen
 from textual.widgets import Button, Footer, Header, Input, Label, ProgressBar, Static
 from textual_plotext import PlotextPlot
 
+from dbc.theta import THETA_TABLE, to_physical
 from hil_bridge.console.widgets import (
     CostPlot,
     EcuPanel,
@@ -30,7 +31,6 @@ from hil_bridge.console.widgets import (
     ProposalPanel,
     StatusBar,
 )
-from sim_ecu.controller import THETA_TABLE, to_physical
 
 # ---------------------------------------------------------------------------------- main
 
@@ -84,7 +84,7 @@ class SessionSetupScreen(Screen[dict]):
 
     def compose(self) -> ComposeResult:
         from sim_ecu.scenarios import SCENARIO_NAMES
-        from tuner.objective import DEFAULT_WEIGHTS
+        from tuner.objective import CAR_FAILURE_COST, DEFAULT_WEIGHTS
         from tuner.session_records import MANUAL_THETA
 
         yield Header(show_clock=False)
@@ -97,7 +97,7 @@ class SessionSetupScreen(Screen[dict]):
             yield Label("Cost weights w1,w2,w3 (RMS e_y, RMS e_ψ, RMS δ̈)")
             yield Input(",".join(f"{w:g}" for w in DEFAULT_WEIGHTS), id="weights")
             yield Label("Failure cost (J of a failed lap on the car)")
-            yield Input("1.0", id="failure_cost")
+            yield Input(f"{CAR_FAILURE_COST:g}", id="failure_cost")
             yield Label("Manual baseline θ, normalised (6 numbers in [0,1])")
             yield Input(",".join(f"{t:g}" for t in MANUAL_THETA), id="manual_theta")
             yield Static(id="setup-error", classes="error")

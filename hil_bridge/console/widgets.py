@@ -21,8 +21,8 @@ from textual.widget import Widget
 from textual.widgets import DataTable, ProgressBar, Static
 from textual_plotext import PlotextPlot
 
-from sim_ecu.controller import THETA_TABLE, to_physical
-from sim_ecu.lap import FAIL_E_Y
+from dbc.lap_contract import FAIL_E_Y
+from dbc.theta import THETA_TABLE, to_physical
 from tuner.session_records import Trial
 
 

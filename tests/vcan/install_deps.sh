@@ -3,7 +3,7 @@
 # (Debian packages, as root) and virtme-ng (into the project's venv).
 #
 # Why a VM at all: the host kernels here are built without CAN, so real SocketCAN exists only
-# inside a guest booted with Debian's own kernel (see shared/VCAN.md).
+# inside a guest booted with Debian's own kernel (see docs/vcan.md).
 #
 # Idempotent: when everything is present it changes nothing and touches no network; apt-get
 # update runs only when a package must be installed and apt's lists cannot provide it.

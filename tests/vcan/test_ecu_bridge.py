@@ -51,10 +51,10 @@ from dbc import (
     set_crc,
 )
 from dbc.database import data_id, message
+from dbc.theta import to_normalised, to_physical
 from hil_bridge.client import SyncEcuClient
 from hil_bridge.recorder import LapResult
 from hil_bridge.replay import replay_file
-from sim_ecu.controller import to_normalised, to_physical
 from sim_ecu.lap import simulate_laps
 from sim_ecu.scenarios import get_scenario
 

@@ -17,8 +17,9 @@ from typing import Any
 
 import numpy as np
 
+from tuner.objective import SIM_FAILURE_COST
+
 DIM = 6
-FAILURE_COST = 0.5
 TARGET_MEDIAN_S, TARGET_P95_S, TARGET_RATIO = 0.5, 1.0, 1.5
 
 
@@ -36,7 +37,7 @@ def synthetic_costs(theta: np.ndarray, fidelity: str) -> np.ndarray:
         centre, scale, offset, ripple = np.array([0.2, 0.1, 0.5, 0.2, 0.9, 0.7]), 0.45, 0.12, 0.015
     bowl = offset + scale * ((theta - centre) ** 2 * weights).sum(-1)
     cost = bowl + ripple * np.sin(6.0 * theta).sum(-1)
-    return np.where(cost > 0.45, FAILURE_COST, cost)
+    return np.where(cost > 0.45, SIM_FAILURE_COST, cost)
 
 
 def _design(n_lf: int, n_hf: int, seed: int) -> tuple[np.ndarray, ...]:

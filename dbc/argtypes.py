@@ -1,9 +1,9 @@
 """argparse value types for numbers, shared by every command line of the project.
 
 They raise ``argparse.ArgumentTypeError``, so a bad value ends in argparse's usage line and
-``error: argument --x: …`` (exit status 2), never in a traceback. Here, in the lowest package
-with a command line, so that ``python -m sim_ecu`` and ``hil-tune`` share them without the
-simulator importing the application.
+``error: argument --x: …`` (exit status 2), never in a traceback. Here, in the contract
+package both ends import, so that ``python -m sim_ecu`` and ``hil-tune`` share them without the
+simulator importing the application or the application the simulator.
 """
 
 from __future__ import annotations
@@ -32,16 +32,17 @@ def positive_float(text: str) -> float:
     return value
 
 
-def int_at_least(low: int) -> Callable[[str], int]:
-    """An integer ≥ ``low``."""
+def int_at_least(low: int, high: int | None = None) -> Callable[[str], int]:
+    """An integer ≥ ``low`` (and ≤ ``high`` if given)."""
 
     def parse(text: str) -> int:
         try:
             value = int(text)
         except ValueError:
             raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-        if value < low:
-            raise argparse.ArgumentTypeError(f"must be >= {low}, got {text!r}")
+        if value < low or (high is not None and value > high):
+            bounds = f">= {low}" if high is None else f"in {low}..{high}"
+            raise argparse.ArgumentTypeError(f"must be {bounds}, got {text!r}")
         return value
 
     parse.__name__ = f"integer >= {low}"  # argparse names the type in some messages

@@ -11,7 +11,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-SIM_FAILURE_COST = 0.5  # the simulation studies' failure cost (the car's is 1.0, per session)
+from tuner.objective import SIM_FAILURE_COST
+
 #: Stage 1's default plant: the nominal model, as in the paper (the car, or the emulated
 #: ``test-vehicle``, is the high fidelity; running stage 1 on it would leave no fidelity gap).
 LF_SCENARIO = "nominal"

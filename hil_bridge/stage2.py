@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from hil_bridge.realtime import freeze_heap
-from hil_bridge.recorder import DT
+from dbc.lap_contract import DT
+from hil_bridge.heap_freeze import freeze_heap
 from tuner.objective import cost_terms
 
 LAP_TO_OUTCOME = {"completed": "completed", "failed": "failed", "invalid": "invalid",

@@ -5,8 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 from hil_bridge.client import EcuClient
-from hil_bridge.embedded import open_embedded_bus
-from hil_bridge.workflow import drive_trial, write_trial
+from hil_bridge.simulated_car import open_embedded_bus
+from hil_bridge.stage2 import drive_trial, write_trial
 from tuner.session import Session, SessionConfig
 
 

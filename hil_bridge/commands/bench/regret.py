@@ -1,4 +1,8 @@
-"""The benchmarks of the tuner and the bridge (registered under `hil-tune bench`)."""
+"""`hil-tune bench regret`: simple regret vs HF evaluations (the paper's Fig. 6 and Fig. 7).
+
+LF = stage 1 on each perturbed study (cached under bench/results/lf/), HF = the nominal
+simulation, J* from bench/results/optima.json.
+"""
 
 from __future__ import annotations
 
@@ -7,69 +11,40 @@ import json
 import sys
 from pathlib import Path
 
-from hil_bridge.commands.bench import RESULTS, write_result
+from dbc.argtypes import int_at_least
+from hil_bridge.commands.bench.output import RESULTS, add_output_args, out_path, write_result
 from hil_bridge.errors import UserError
-from sim_ecu.argtypes import int_at_least
 
 FIG6 = ("study1", "study2", "study3")
 FIG7 = ("D+1%", "D+5%", "D+10%")
+FIG6_METHODS, FIG7_METHODS = "ar1,nargp,sfgp", "ar1,sfgp"
 
 
-def register(bsub, common) -> None:
-    lat = bsub.add_parser("latency", help="proposal latency: SFGP/AR1/NARGP vs plain BoTorch")
-    lat.add_argument("--repeats", type=int_at_least(1), default=10,
-                     help="proposals timed per setting (default 10)")
-    common(lat, "latency.json", run_latency)
-
+def register(bsub: argparse._SubParsersAction) -> None:
     reg = bsub.add_parser(
         "regret", help="simple regret vs HF evaluations (paper Fig. 6; --fig7 for Fig. 7)",
         description="LF = stage 1 on each perturbed study (cached under bench/results/lf/), "
         "HF = nominal simulation, J* from bench/results/optima.json.")
     reg.add_argument("--fig7", action="store_true",
-                     help="LF from D+1%%, D+5%%, D+10%%, AR1GP-BO vs SFGP-BO → regret_d.json")
+                     help="LF from D+1%%, D+5%%, D+10%%, AR1GP-BO vs SFGP-BO → regret_d.json "
+                     "(the defaults of --studies, --methods and --out; given ones are kept)")
     reg.add_argument("--studies", help="comma-separated LF scenarios (default: study1-3)")
-    reg.add_argument("--methods", default="ar1,nargp,sfgp")
+    reg.add_argument("--methods", default=None,
+                     help=f"comma-separated methods (default {FIG6_METHODS}; --fig7: {FIG7_METHODS})")
     reg.add_argument("--trials", type=int_at_least(1), default=10, help="trials per method (default 10)")
     reg.add_argument("--n-init", type=int_at_least(1), default=2, help="random initial HF points per trial")
     reg.add_argument("--n-hf", type=int_at_least(1), default=20, help="HF evaluations per trial")
-    reg.add_argument("--seed", type=int, default=0)
+    reg.add_argument("--seed", type=int_at_least(0), default=0)
     reg.add_argument("--replot", action="store_true",
                      help="only redraw the PNGs from an existing --out JSON")
-    common(reg, "regret.json", run_regret)
-
-    br = bsub.add_parser("bridge", help="telemetry rate with zero loss, latency, abort latency")
-    common(br, "bridge.json", run_bridge)
-
-
-def run_bridge(args: argparse.Namespace) -> int:
-    from hil_bridge.bench_bridge import run_bridge_bench
-
-    res = run_bridge_bench()
-    if not args.json:
-        print(f"max rate with zero loss {res['max_rate_hz_zero_loss']:.0f} frames/s, latency p50 "
-              f"{res['latency_p50_ms']:.3f} ms p99 {res['latency_p99_ms']:.3f} ms, abort "
-              f"{res['abort_latency_ms']:.2f} ms")
-    write_result(args, res)
-    return 0
-
-
-def run_latency(args: argparse.Namespace) -> int:
-    from tuner.bench.latency import run_latency as latency
-
-    res = latency(repeats=args.repeats)
-    if not args.json:
-        for n, r in res["results"].items():
-            print(f"80 LF + {n:>2} HF: " + "  ".join(
-                f"{m} {r[m]['median_s']:.3f}/{r[m]['p95_s']:.3f}s" for m in
-                ("ar1", "nargp", "sfgp", "stgp_all")) + f"  ar1/stgp {r['ratio_to_stgp_all']['ar1']:.2f}")
-    write_result(args, res)
-    return 0
+    add_output_args(reg, "regret.json", run)
 
 
 def lf_dataset(scenario: str, seed: int):
     """Stage 1 on ``scenario`` — computed once per (scenario, seed), cached under bench/results/lf/."""
-    from hil_bridge.objectives import sim_objective
-    from tuner.stage1 import LFDataset, run_stage1
+    from hil_bridge.sim_objective import sim_objective
+    from tuner.lf_dataset import LFDataset
+    from tuner.stage1 import run_stage1
 
     path = RESULTS / "lf" / f"{scenario}_seed{seed}.json"
     if path.exists():
@@ -92,25 +67,33 @@ def nominal_optimum() -> float:
         raise UserError(f"{path} has no nominal optimum: run `hil-tune bench optima` first") from None
 
 
-def run_regret(args: argparse.Namespace) -> int:
+def _names(text: str, what: str) -> list[str]:
+    names = [n.strip() for n in text.split(",") if n.strip()]
+    if not names:
+        raise UserError(f"{what}: give at least one name")
+    return names
+
+
+def run(args: argparse.Namespace) -> int:
     from hil_bridge.cliargs import check_scenario
-    from hil_bridge.objectives import sim_cost
+    from hil_bridge.sim_objective import sim_cost
     from tuner.bench.regret import LABELS, METHODS, regret_study, summarise
 
-    studies = ([check_scenario(s.strip()) for s in args.studies.split(",")] if args.studies
-               else list(FIG7 if args.fig7 else FIG6))
-    methods = ["ar1", "sfgp"] if args.fig7 and args.methods == "ar1,nargp,sfgp" else \
-        [m.strip() for m in args.methods.split(",")]
+    if args.fig7 and args.out is None:
+        args.default_out = "regret_d.json"
+    studies = ([check_scenario(s) for s in _names(args.studies, "--studies")]
+               if args.studies is not None else list(FIG7 if args.fig7 else FIG6))
+    methods = _names(args.methods if args.methods is not None
+                     else FIG7_METHODS if args.fig7 else FIG6_METHODS, "--methods")
     if any(m not in METHODS for m in methods):
         raise UserError(f"--methods: choose from {', '.join(METHODS)}")
-    if args.fig7 and args.out == str(RESULTS / "regret.json"):
-        args.out = str(RESULTS / "regret_d.json")
+    out = out_path(args)
     if args.replot:
         try:
-            result = json.loads(Path(args.out).read_text())
+            result = json.loads(out.read_text())
         except (OSError, ValueError) as exc:
-            raise UserError(f"--replot: cannot read {args.out}: {exc}") from None
-        for png in plot_regret_pngs(result, Path(args.out)):
+            raise UserError(f"--replot: cannot read {out}: {exc}") from None
+        for png in plot_regret_pngs(result, out):
             print(f"wrote {png}", file=sys.stderr)
         return 0
     j_star = nominal_optimum()
@@ -131,11 +114,12 @@ def run_regret(args: argparse.Namespace) -> int:
             res["sfgp"] = shared_sfgp
         timing[s] = res.pop("_proposal_seconds_median")
         result[s] = res
-    meta = {"j_star_nominal": j_star, "proposal_seconds_median": timing, "trials": args.trials, "n_init": args.n_init,
-            "n_hf": args.n_hf, "seed": args.seed, "summary": {s: summarise(r) for s, r in result.items()},
+    meta = {"j_star_nominal": j_star, "proposal_seconds_median": timing, "trials": args.trials,
+            "n_init": args.n_init, "n_hf": args.n_hf, "seed": args.seed,
+            "summary": {s: summarise(r) for s, r in result.items()},
             "command": "hil-tune bench regret" + (" --fig7" if args.fig7 else "")}
-    pngs = plot_regret_pngs(result, Path(args.out))
-    summary_path = Path(args.out).with_name(Path(args.out).stem + "_summary.json")
+    pngs = plot_regret_pngs(result, out)
+    summary_path = out.with_name(out.stem + "_summary.json")
     summary_path.write_text(json.dumps(meta, indent=2) + "\n")
     if not args.json:
         for s, summ in meta["summary"].items():

@@ -1,4 +1,4 @@
-"""Buses for the client: the embedded simulated car (the default) and real interfaces.
+"""The embedded simulated car: the application's default when no real bus is given.
 
 With no bus given, the application drives :class:`sim_ecu.ecu.SimEcu` over an in-process
 python-can ``virtual`` channel: the ECU gets one bus object of the channel (its own thread), the
@@ -7,7 +7,10 @@ on a real bus. Each call uses a new uniquely named channel, so parallel tests or
 one process never hear each other.
 
 The virtual interface's receive queues are unbounded here: they block the *sender* when full
-(VCAN.md), and a bounded client queue would let a slow console stall the simulated car.
+(docs/vcan.md), and a bounded client queue would let a slow console stall the simulated car.
+
+This module is where the application meets the simulator; the car path (client, recorder,
+console, lap) imports it only when it starts the embedded car. Real buses: :func:`dbc.bus.open_bus`.
 """
 
 from __future__ import annotations
@@ -20,13 +23,14 @@ from typing import Any
 
 import can
 
-from hil_bridge.errors import UserError
-from sim_ecu.ecu import HEARTBEAT_TIMEOUT_S, SimEcu, SimEcuError
-from sim_ecu.ecu import open_bus as _open_ecu_bus
+from dbc.lap_contract import HEARTBEAT_TIMEOUT_S
+from sim_ecu.ecu import SimEcu
 from sim_ecu.faults import NO_FAULTS, FaultInjection
 from sim_ecu.lap import LapSetup
+from sim_ecu.scenarios import TEST_VEHICLE
 
-DEFAULT_SCENARIO = "test-vehicle"
+#: The car the application drives when no bus is given: the emulated real car.
+DEFAULT_SCENARIO = TEST_VEHICLE
 
 
 @dataclass(frozen=True)
@@ -53,13 +57,10 @@ def embedded_car(
     ecu_bus = can.Bus(interface="virtual", channel=channel)
     tool_bus = can.Bus(interface="virtual", channel=channel)
     try:
-        try:
-            ecu = SimEcu(
-                ecu_bus, scenario=scenario, time_scale=time_scale,
-                heartbeat_timeout=heartbeat_timeout, faults=faults, setup=setup,
-            )
-        except SimEcuError as exc:
-            raise UserError(str(exc)) from None
+        ecu = SimEcu(  # SimEcuError (a HilTunerError) for a bad scenario or setting
+            ecu_bus, scenario=scenario, time_scale=time_scale,
+            heartbeat_timeout=heartbeat_timeout, faults=faults, setup=setup,
+        )
         ecu.start()
         try:
             yield EmbeddedCar(tool_bus, ecu, channel)
@@ -79,11 +80,3 @@ def open_embedded_bus(
     with embedded_car(scenario, time_scale, **car_options) as car:
         yield car.bus
 
-
-def open_bus(interface: str, channel: str, bitrate: int | None = None) -> can.BusABC:
-    """A real (or externally shared virtual) bus; UserError saying why it cannot be opened."""
-    kwargs = {"bitrate": bitrate} if bitrate else {}
-    try:
-        return _open_ecu_bus(interface, channel, **kwargs)
-    except SimEcuError as exc:
-        raise UserError(str(exc)) from None
