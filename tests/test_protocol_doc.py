@@ -34,7 +34,8 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 
 from dbc import e2e, set_crc
 from dbc.database import COUNTER_MODULO, COUNTER_SIGNAL, CRC_SIGNAL, data_id, load_database
-from dbc.param_set import PARAM_FRAMES, PARAM_NAMES
+from dbc.param_set import PARAM_FRAMES
+from dbc.theta import THETA_NAMES
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "protocol.md"
 
@@ -395,14 +396,14 @@ def test_e2e_parameters_match_code_and_dbc(tables, db):
 
 
 def test_theta_table_matches_controller_and_frames(tables):
-    from sim_ecu.controller import THETA_TABLE
+    from dbc.theta import THETA_TABLE
 
     table = _one(tables, "θ parameter")
     frame_of = {p: frame for frame, params in PARAM_FRAMES for p in params}
     problems = []
     names = [row[0] for row in table.rows]
-    if names != list(PARAM_NAMES):
-        problems.append(f"{table.where()}: parameters {names}, code order {list(PARAM_NAMES)}")
+    if names != list(THETA_NAMES):
+        problems.append(f"{table.where()}: parameters {names}, code order {list(THETA_NAMES)}")
     spec = {t.name: t for t in THETA_TABLE}
     for row in table.rows:
         name, frame, lo, hi, unit = row[:5]
