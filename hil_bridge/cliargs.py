@@ -82,6 +82,23 @@ def writable_path(path: str, what: str) -> Path:
     return p
 
 
+def output_dir(path: str, what: str) -> Path:
+    """An output directory the user named, created now (its parent must exist): UserError if
+    it cannot be, before any work."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise UserError(f"{what}: {str(p)!r} exists and is not a directory")
+    if not p.exists():
+        writable_path(path, what)
+        try:
+            p.mkdir()
+        except OSError as exc:
+            raise UserError(f"{what}: cannot create {str(p)!r} ({exc.strerror})") from None
+    if not os.access(p, os.W_OK):
+        raise UserError(f"{what}: {str(p)!r} is not writable")
+    return p
+
+
 def print_json(obj) -> None:
     json.dump(obj, sys.stdout, indent=2, sort_keys=False)
     sys.stdout.write("\n")

@@ -35,6 +35,7 @@ import asyncio
 import collections
 import copy
 import enum
+import math
 import threading
 import time
 from collections.abc import Callable, Coroutine, Sequence
@@ -59,11 +60,17 @@ from dbc import (
     set_crc,
 )
 from dbc.errors import HilTunerError
-from dbc.lap_contract import TELEMETRY_MESSAGES
+from dbc.lap_contract import DT, TELEMETRY_MESSAGES
 from dbc.theta import to_normalised, to_physical, validate_theta
 from hil_bridge.envelope import Envelope
 from hil_bridge.mcap_log import EventKind, McapLogWriter
-from hil_bridge.recorder import LapRecorder, LapResult, Sample, decode_stats_delta
+from hil_bridge.recorder import (
+    MAX_LAP_SAMPLES,
+    LapRecorder,
+    LapResult,
+    Sample,
+    decode_stats_delta,
+)
 
 #: No telemetry and no LAP_STATUS for this long during a lap: the ECU is taken for dead.
 ECU_SILENCE_S = 1.0
@@ -647,6 +654,9 @@ class EcuClient:
             recorder=LapRecorder(
                 set_id=confirmed.set_id, theta=confirmed.theta,
                 theta_physical=confirmed.theta_physical, max_lost=self.max_lost,
+                # the lap's window: no sample beyond the timeout (plus a second) can be genuine
+                max_samples=(MAX_LAP_SAMPLES if timeout is None
+                             else min(MAX_LAP_SAMPLES, math.ceil(timeout / DT) + 100)),
             ),
             set_id=confirmed.set_id,
             on_sample=on_sample,

@@ -20,7 +20,6 @@ from typing import Any
 
 import numpy as np
 
-from hil_bridge.errors import UserError
 from hil_bridge.sim_objective import LF_SCENARIO
 from hil_bridge.simulated_car import DEFAULT_SCENARIO as CAR_SCENARIO
 from hil_bridge.stage2 import drive_trial, write_trial
@@ -162,9 +161,7 @@ def run_demo(s: DemoSettings) -> dict[str, Any]:
     import torch
 
     torch.set_num_threads(1)
-    if not s.out.parent.exists():
-        raise UserError(f"--out: {str(s.out.parent)!r} does not exist")
-    s.out.mkdir(exist_ok=True)
+    s.out.mkdir(exist_ok=True)  # the command line checked it (cliargs.output_dir)
     t0 = time.perf_counter()
     session = open_session(s)
     try:

@@ -8,7 +8,9 @@ carrying the ECU's 16-bit ``sample_counter``. The recorder
 - assembles samples by the *unwrapped* counter (the ECU's counter, not arrival times, is the time
   base; it wraps at 65536 = 655 s of driving), whatever order the frames arrive in;
 - counts what went wrong: lost samples (gaps and samples with a missing part), duplicated parts,
-  out-of-order arrivals, frames outside the lap's counter window ("stray");
+  out-of-order arrivals, frames outside the lap's counter window ("stray": before its start,
+  beyond ``max_samples``, or more than ``max_jump`` samples ahead of the newest sample — one
+  CRC-valid frame with a wild counter must not grow the lap to millions of samples);
 - watches for the deviation limit itself (|e_y| > 3 m): the bridge must not depend on the ECU's
   status frame to know a lap failed;
 - scores a completed lap with the one cost function, :func:`tuner.objective.cost_terms`, over the
@@ -33,6 +35,13 @@ from tuner.objective import DEFAULT_WEIGHTS, cost_terms
 
 #: Every status a lap result can have.
 LAP_STATUSES = ("completed", "failed", "aborted", "invalid", "timeout", "error")
+
+#: Longest lap the recorder takes by default, in samples (an hour at 100 Hz); the live client
+#: narrows it to the lap's timeout.
+MAX_LAP_SAMPLES = 360_000
+#: Furthest a sample may lie ahead of the newest one, in samples: 2 s. A longer gap is ECU
+#: silence, which ends the lap on the live bridge (``client.ECU_SILENCE_S``) anyway.
+MAX_JUMP_SAMPLES = 200
 
 # lap_time is sent with 1 ms resolution and lies in [(N−1)·dt, N·dt] for N samples: the lower
 # bound on N derived from it needs that much slack (in samples).
@@ -60,7 +69,7 @@ class FrameStats:
     lost_samples: int = 0  # samples in 0 … N−1 missing or missing a part
     duplicated: int = 0  # a part of a sample received again (other E2E counter)
     out_of_order: int = 0  # a frame older than one already received of its message
-    stray: int = 0  # sample counter outside the lap's window (before its start)
+    stray: int = 0  # sample counter outside the lap's window (before start, too far ahead)
     crc_errors: int = 0  # codec: frames dropped for a bad E2E CRC
     counter_jumps: int = 0  # codec: E2E counter gaps (frames lost on the bus)
     lost_frames: int = 0  # codec: sum of those gaps
@@ -139,9 +148,14 @@ class LapRecorder:
         dt: float = DT,
         weights: tuple[float, float, float] = DEFAULT_WEIGHTS,
         fail_e_y: float = FAIL_E_Y,
+        max_samples: int = MAX_LAP_SAMPLES,
+        max_jump: int = MAX_JUMP_SAMPLES,
     ) -> None:
         if max_lost < 0:
             raise ValueError("max_lost must be >= 0")
+        if max_samples < 3 or max_jump < 1:
+            raise ValueError("max_samples must be >= 3 and max_jump >= 1")
+        self.max_samples, self.max_jump = int(max_samples), int(max_jump)
         self.set_id = set_id
         self.theta = tuple(theta) if theta is not None else None
         self.theta_physical = tuple(theta_physical) if theta_physical is not None else None
@@ -167,7 +181,7 @@ class LapRecorder:
             return None
         self._frames += 1
         k = self._unwrap(int(signals["sample_counter"]))
-        if k < 0:
+        if k < 0 or k >= self.max_samples or k > max(self._top, 0) + self.max_jump:
             self._stray += 1
             return None
         store: dict[int, Any] = (

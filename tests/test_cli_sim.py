@@ -71,3 +71,10 @@ def test_stage1_command_scores_with_its_weights_and_records_them(tmp_path, capsy
     assert len(lf) == 4 and lf.weights == w
     again = simulate_laps(lf.theta, weights=w)
     np.testing.assert_allclose(lf.cost, again.cost, rtol=1e-12)
+
+
+def test_traces_go_to_exactly_the_path_given(tmp_path):
+    target = tmp_path / "lap-traces"  # no .npz suffix: numpy would add one to a name
+    assert main(["sim", "--theta", MANUAL, "--traces", str(target)]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["lap-traces"]
+    assert "e_y" in np.load(target)

@@ -222,3 +222,29 @@ def test_decode_stats_delta_counts_only_the_lap():
     after = DecodeStats(decoded=25, bad_crc=4, lost_frames=2, counter_jumps=1)
     d = decode_stats_delta(before, after)
     assert (d.decoded, d.bad_crc, d.lost_frames, d.counter_jumps) == (15, 3, 2, 1)
+
+
+def _feed(rec: LapRecorder, k: int) -> None:
+    for name, sig in telemetry_signals(k, 0.1, 0.0, 0.0, 1.0, 20.0):
+        rec.feed(name, sig, 0.0)
+
+
+def test_a_wild_sample_counter_is_stray_and_does_not_grow_the_lap():
+    rec = LapRecorder()
+    for k in range(10):
+        _feed(rec, k)
+    # one CRC-valid frame far ahead, as a corrupt-but-valid counter would be
+    rec.feed("TELEM_TRACKING", {"sample_counter": 30_000, "e_y": 0.0, "e_psi": 0.0}, 0.0)
+    for k in range(10, 20):
+        _feed(rec, k)
+    res = rec.result("completed", lap_time=0.2)
+    assert res.stats.stray == 1 and res.status == "completed"
+    np.testing.assert_array_equal(res.k, np.arange(20))
+
+
+def test_samples_beyond_the_lap_window_are_stray():
+    rec = LapRecorder(max_samples=100)
+    for k in range(150):
+        _feed(rec, k)
+    res = rec.result("completed", lap_time=1.0)
+    assert res.stats.stray == 150 and len(res.k) == 100

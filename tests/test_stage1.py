@@ -109,16 +109,19 @@ def test_dataset_round_trips_through_json(dataset: LFDataset, tmp_path) -> None:
     assert loaded.weights == dataset.weights == DEFAULT_WEIGHTS
 
 
-def test_weights_are_recorded_and_a_file_without_them_means_the_defaults(tmp_path) -> None:
-    lf = run_stage1(bowl_objective, d=2, n_init=2, n_ipv=0, n_ei=1, weights=(1.0, 2.0, 0.5))
+def test_weights_are_recorded_and_a_file_without_them_is_refused(tmp_path) -> None:
+    lf = run_stage1(bowl_objective, d=2, n_init=2, n_ipv=0, n_ei=1, weights=(1.0, 2.0, 0.5),
+                    scenario="nominal")
     path = tmp_path / "lf.json"
     lf.save(path)
     assert LFDataset.load(path).weights == (1.0, 2.0, 0.5)
-    raw = lf.to_json()
-    del raw["weights"]  # files written before the field: all made with the default weights
-    path.write_text(json.dumps(raw))
-    assert LFDataset.load(path).weights == DEFAULT_WEIGHTS
     assert "NaN" not in path.read_text()  # strict JSON: failed-lap terms are null
+    for field in ("weights", "scenario"):  # a set that cannot be checked against a session
+        raw = lf.to_json()
+        del raw[field]
+        path.write_text(json.dumps(raw))
+        with pytest.raises(LFDatasetError, match=f"missing field '{field}'"):
+            LFDataset.load(path)
 
 
 def _corrupt(raw: dict, change) -> dict:
@@ -138,6 +141,16 @@ def _corrupt(raw: dict, change) -> dict:
         (lambda r: r.update(theta="abc"), "wrong type"),
         (lambda r: r.update(weights=[1, 3]), "three non-negative numbers"),
         (lambda r: r.update(weights=[1, "x", 3]), "weights must be numbers"),
+        (lambda r: r.update(weights=[0, 0, 0]), "at least one weight must be > 0"),
+        (lambda r: r["cost"].__setitem__(0, "0.3"), "'0.3' is not a number"),
+        (lambda r: r["cost"].__setitem__(0, -0.1), r"finite J in \[0, 1000\]"),
+        (lambda r: r["cost"].__setitem__(0, 1e300), r"finite J in \[0, 1000\]"),
+        (lambda r: r["cost"].__setitem__(0, True), "True is not a number"),
+        (lambda r: r["completed"].__setitem__(0, 1), "completed must be a list of true/false"),
+        (lambda r: r.update(scenario=None), "scenario must be the simulated plant's name"),
+        (lambda r: r.update(seed="abc"), "seed must be a non-negative integer"),
+        (lambda r: r.update(seed=-3), "seed must be a non-negative integer"),
+        (lambda r: r["terms"].update(e_y_rms="x"), "term e_y_rms has the wrong type"),
     ],
 )
 def test_loading_a_malformed_dataset_names_the_problem(dataset, tmp_path, change, message) -> None:

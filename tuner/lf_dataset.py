@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,6 +21,12 @@ from tuner.objective import DEFAULT_WEIGHTS, check_weights
 FORMAT = "hil-tuner.lf-dataset"
 FORMAT_VERSION = 1
 ROW_KINDS = ("init", "ipv", "ei")
+#: Every field a file must have: a set without its scenario or weights cannot be checked against
+#: the session that takes it.
+REQUIRED_FIELDS = ("theta", "cost", "completed", "acquisition", "scenario", "weights")
+#: Largest J a file may hold: J is a sum of RMS errors (about 0.01–2 here); a cost far beyond
+#: that is a corrupt file, and it would overflow the model's standardisation.
+MAX_COST = 1e3
 class LFDatasetError(HilTunerError, ValueError):
     """An LF data set file or an objective's output is not usable; the message says why."""
 
@@ -90,35 +97,53 @@ class LFDataset:
             raise bad(f'not an LF data set (expected "format": "{FORMAT}")')
         if raw.get("format_version") != FORMAT_VERSION:
             raise bad(f"unsupported format_version {raw.get('format_version')!r}")
-        try:
-            theta = np.asarray(raw["theta"], dtype=np.float64)
-            cost = np.asarray(raw["cost"], dtype=np.float64)
-            completed = np.asarray(raw["completed"], dtype=bool)
-            terms = {
-                str(k): np.asarray([math.nan if x is None else x for x in v], dtype=np.float64)
-                for k, v in raw.get("terms", {}).items()
-            }
-            acquisition = [str(a) for a in raw["acquisition"]]
-        except KeyError as exc:
-            raise bad(f"missing field {exc.args[0]!r}") from None
-        except (TypeError, ValueError) as exc:
-            raise bad(f"a field has the wrong type or shape ({exc})") from None
-        n = cost.shape[0] if cost.ndim == 1 else -1
+        missing = [k for k in REQUIRED_FIELDS if k not in raw]
+        if missing:
+            raise bad(f"missing field {missing[0]!r}")
+        theta_rows = raw["theta"]
+        if not isinstance(theta_rows, list) or not all(isinstance(r, list) for r in theta_rows):
+            raise bad("theta has the wrong type: a list of rows of numbers")
+        theta = np.asarray([_numbers(r, "theta", bad) for r in theta_rows], dtype=np.float64)
+        cost = np.asarray(_numbers(raw["cost"], "cost", bad), dtype=np.float64)
+        completed_raw = raw["completed"]
+        if not isinstance(completed_raw, list) or not all(isinstance(c, bool) for c in completed_raw):
+            raise bad("completed must be a list of true/false")
+        completed = np.asarray(completed_raw, dtype=bool)
+        if not isinstance(raw["acquisition"], list):
+            raise bad("acquisition must be a list")
+        acquisition = [str(a) for a in raw["acquisition"]]
+        terms_raw = raw.get("terms", {})
+        if not isinstance(terms_raw, dict):
+            raise bad("terms must be an object of lists")
+        terms = {str(k): np.asarray(_numbers(v, f"term {k}", bad, allow_null=True),
+                                    dtype=np.float64) for k, v in terms_raw.items()}
+        n = cost.shape[0]
         if theta.ndim != 2 or theta.shape[0] != n or n < 1:
             raise bad("theta must be [n, d] and cost [n] with the same n >= 1")
-        if not (np.isfinite(theta).all() and np.isfinite(cost).all()):
-            raise bad("theta and cost must be finite numbers")
+        if not np.isfinite(theta).all():
+            raise bad("theta must be finite numbers")
         if theta.min() < 0.0 or theta.max() > 1.0:
             raise bad("theta must be normalised to [0, 1]")
+        if not np.isfinite(cost).all() or cost.min() < 0.0 or cost.max() > MAX_COST:
+            raise bad(f"every cost must be a finite J in [0, {MAX_COST:g}] (J is a sum of RMS "
+                      f"values; got {cost.min():g} … {cost.max():g})")
         if completed.shape != (n,) or len(acquisition) != n:
             raise bad("completed and acquisition must have one entry per run")
         if any(a not in ROW_KINDS for a in acquisition):
             raise bad(f"acquisition entries must be one of {ROW_KINDS}")
         if any(v.shape != (n,) for v in terms.values()):
             raise bad("every term must have one value per run")
+        scenario = raw["scenario"]
+        if not isinstance(scenario, str) or not scenario:
+            raise bad(f"scenario must be the simulated plant's name, got {scenario!r}")
         seed = raw.get("seed")
+        if seed is not None and (isinstance(seed, bool) or not isinstance(seed, int) or seed < 0):
+            raise bad(f"seed must be a non-negative integer or null, got {seed!r}")
+        versions = raw.get("versions", {})
+        if not isinstance(versions, dict):
+            raise bad("versions must be an object")
         try:
-            weights = check_weights(raw.get("weights", DEFAULT_WEIGHTS))
+            weights = check_weights(raw["weights"])
         except ValueError as exc:
             raise bad(str(exc)) from None
         return cls(
@@ -126,12 +151,28 @@ class LFDataset:
             cost=cost,
             completed=completed,
             terms=terms,
-            scenario=raw.get("scenario"),
-            seed=None if seed is None else int(seed),
+            scenario=scenario,
+            seed=seed,
             acquisition=acquisition,
-            versions={str(k): str(v) for k, v in raw.get("versions", {}).items()},
+            versions={str(k): str(v) for k, v in versions.items()},
             weights=weights,
         )
+
+
+def _numbers(values: Any, what: str, bad: Callable[[str], LFDatasetError], *,
+             allow_null: bool = False) -> list[float]:
+    """A JSON list of numbers (not strings, not booleans) as floats; null → NaN if allowed."""
+    if not isinstance(values, list):
+        raise bad(f"{what} has the wrong type: a list of numbers")
+    out = []
+    for v in values:
+        if v is None and allow_null:
+            out.append(math.nan)
+        elif isinstance(v, bool) or not isinstance(v, int | float):
+            raise bad(f"{what} has the wrong type: {v!r} is not a number")
+        else:
+            out.append(float(v))
+    return out
 
 
 def _finite_or_none(x: float) -> float | None:

@@ -107,6 +107,9 @@ def check_weights(values, what: str = "weights") -> tuple[float, float, float]:
         raise ValueError(f"{what} must be numbers, got {values!r}") from None
     if len(w) != 3 or not all(math.isfinite(x) and x >= 0 for x in w):
         raise ValueError(f"{what} must be three non-negative numbers, got {values!r}")
+    if not any(w):
+        raise ValueError(f"{what}: at least one weight must be > 0 (with all three 0, J is 0 "
+                         "for every lap)")
     return w  # type: ignore[return-value]
 
 

@@ -55,5 +55,7 @@ def run(args: argparse.Namespace) -> int:
 
     app = ConsoleApp(path, interface=args.interface, channel=args.channel,
                      time_scale=args.time_scale, scenario=args.scenario)
-    code = app.run()
-    return int(code or 0)
+    app.run()
+    # run() returns the app's return *value*; the status is return_code (Textual sets 1 when
+    # the app ended on an unhandled exception, after printing it)
+    return int(app.return_code or 0)

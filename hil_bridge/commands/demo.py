@@ -6,7 +6,7 @@ import argparse
 from pathlib import Path
 
 from dbc.argtypes import int_at_least, non_negative_float
-from hil_bridge.cliargs import print_json
+from hil_bridge.cliargs import output_dir, print_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -23,7 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--laps", type=int_at_least(1), default=15, help="stage-2 proposals to drive (default 15)")
     p.add_argument("--time-scale", type=non_negative_float, default=10.0,
                    help="ECU pacing: 1 = real time, 10 = ten times faster (default 10)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--ipv", type=int_at_least(0), default=40, help="stage-1 IPV runs (default 40)")
     p.add_argument("--ei", type=int_at_least(0), default=40, help="stage-1 EI runs (default 40)")
     p.add_argument("--json", action="store_true", help="print summary.json")
@@ -32,7 +32,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from hil_bridge.demo import DemoSettings, run_demo, say, tab3
-    out = Path(args.out)
+    out = output_dir(args.out, "--out")
     s = DemoSettings(out=out, session=Path(args.session) if args.session else out / "session.db",
                      laps=args.laps, time_scale=args.time_scale, seed=args.seed,
                      n_ipv=args.ipv, n_ei=args.ei)

@@ -57,7 +57,8 @@ def run(args: argparse.Namespace) -> int:
     )
     row = {"scenario": sc.name, "theta": theta.tolist(), **res.row(0)}
     if traces_path:
-        np.savez(traces_path, **res.traces[0])
+        with traces_path.open("wb") as f:  # np.savez(path) would append ".npz" to any name
+            np.savez(f, **res.traces[0])
     if plot_path:
         from hil_bridge.plots import plot_lap
 

@@ -21,7 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--init", type=int_at_least(2), default=8, help="initial Sobol points (default 8)")
     p.add_argument("--ipv", type=int_at_least(0), default=40, help="IPV runs (default 40)")
     p.add_argument("--ei", type=int_at_least(0), default=40, help="EI runs (default 40)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int_at_least(0), default=0)
     p.add_argument("--failure-cost", type=positive_float, default=SIM_FAILURE_COST,
                    help=f"J of a failed run (default {SIM_FAILURE_COST:g})")
     p.add_argument("--weights", help="cost weights w1,w2,w3 (default 1,3,0.03); a session takes "

@@ -493,7 +493,11 @@ class ConsoleApp(App):
                 with suppress(WorkerCancelled, WorkerFailed):
                     await w.wait()
         await self._disconnect()
-        self.exit(return_code=0)
+        if self.errors:  # the exit status says so: a script or shell sees the session had errors
+            self.exit(return_code=1, message=f"hil-tune console: {len(self.errors)} error(s) "
+                      f"during the session, the last: {self.errors[-1]}")
+        else:
+            self.exit(return_code=0)
 
     # ------------------------------------------------------------------ stage 1
 
