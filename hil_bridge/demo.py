@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from hil_bridge.proposer_process import PrecomputedProposer, propose_off_loop
 from hil_bridge.sim_objective import LF_SCENARIO
 from hil_bridge.simulated_car import DEFAULT_SCENARIO as CAR_SCENARIO
 from hil_bridge.stage2 import drive_trial, write_trial
@@ -51,14 +52,15 @@ def _stage1(s: DemoSettings):
                       scenario=LF_SCENARIO, progress=lambda i, n, rec: bar.update(i))
 
 
-def open_session(s: DemoSettings):
+def open_session(s: DemoSettings, proposer=None):
     from tuner.session import Session, SessionConfig
 
     if s.session.exists():
-        session = Session.open(s.session)
+        session = Session.open(s.session, proposer=proposer)
         say(f"resuming session {s.session}: {len(session.trials())} trials so far")
     else:
-        session = Session.create(s.session, SessionConfig(scenario=LF_SCENARIO, seed=s.seed))
+        session = Session.create(s.session, SessionConfig(scenario=LF_SCENARIO, seed=s.seed),
+                                 proposer=proposer)
     if session.lf_dataset() is None:
         t0 = time.perf_counter()
         lf = _stage1(s)
@@ -76,25 +78,58 @@ async def _drive(session, client, trial, s: DemoSettings, label: str):
     return t
 
 
-async def run_stage2(session, s: DemoSettings) -> None:
+#: Longest wait for the model worker's start (imports torch: over 20 s on a loaded host).
+WORKER_START_TIMEOUT_S = 120.0
+#: Statuses that are an outcome of the controller on the car (the model learns from them).
+OUTCOMES = ("completed", "failed")
+#: Laps lost (invalid, abandoned, interrupted) a run may spend beyond its N laps before it gives up
+#: and reports: enough for a loaded host, not an endless loop when the car cannot be reached.
+MAX_LOST_LAPS = 10
+
+
+def _has_outcome(session, kind: str) -> bool:
+    return any(t.kind == kind and t.status in OUTCOMES for t in session.trials())
+
+
+def _outcomes(session, kind: str) -> int:
+    return sum(t.kind == kind and t.status in OUTCOMES for t in session.trials())
+
+
+def _lost(session) -> int:
+    return sum(t.status in ("invalid", "abandoned", "interrupted") for t in session.trials())
+
+
+async def run_stage2(session, s: DemoSettings, proposer) -> None:
+    """Drive the baselines and proposals until each baseline has an outcome and ``s.laps``
+    proposals have one (completed or failed). A lap lost to anything but the controller
+    (invalid telemetry, an abort for an external reason, a crash) is driven again: a pending
+    trial as it is, an interrupted baseline as a new baseline trial, a lost proposal by the next
+    proposal (the model did not learn from it, so it proposes that θ again)."""
     from hil_bridge.client import EcuClient
     from hil_bridge.simulated_car import open_embedded_bus
 
     (s.out / "logs").mkdir(parents=True, exist_ok=True)
+    await proposer.ready(WORKER_START_TIMEOUT_S)  # before the bus: the worker's start-up is heavy
     with open_embedded_bus(scenario=CAR_SCENARIO, time_scale=s.time_scale) as bus:
         client = EcuClient(bus)
         await client.start()
         try:
-            for t in session.trials():  # a lap interrupted by a crash is driven again
-                if t.status in ("pending",):
+            for t in session.trials():  # written but never driven before the crash
+                if t.status == "pending":
                     await _drive(session, client, t, s, "(resumed)")
-            kinds = {t.kind for t in session.trials()}
-            if "baseline-manual" not in kinds:
-                await _drive(session, client, session.add_baseline("baseline-manual"), s, "manual θ")
-            if "baseline-sim" not in kinds:
-                await _drive(session, client, session.add_baseline("baseline-sim"), s, "best θ from sim")
-            while sum(t.kind == "proposal" and t.status not in ("pending",) for t in session.trials()) < s.laps:
-                trial = session.propose()
+            lost_at_start = _lost(session)
+
+            def may_go_on() -> bool:
+                if _lost(session) - lost_at_start < MAX_LOST_LAPS:
+                    return True
+                say(f"stopping: {MAX_LOST_LAPS} laps lost in this run (see the report)")
+                return False
+
+            for kind, label in (("baseline-manual", "manual θ"), ("baseline-sim", "best θ from sim")):
+                while not _has_outcome(session, kind) and may_go_on():
+                    await _drive(session, client, session.add_baseline(kind), s, label)
+            while _outcomes(session, "proposal") < s.laps and may_go_on():
+                trial = await propose_off_loop(session, proposer)
                 await _drive(session, client, trial, s, "AR1GP-BO proposal")
         finally:
             await client.close()
@@ -106,8 +141,9 @@ def report(session, s: DemoSettings, wall: float) -> dict[str, Any]:
 
     trials = session.trials()
     props = [t for t in trials if t.kind == "proposal"]
-    base = {t.kind: t for t in trials if t.kind.startswith("baseline")}
-    done = [t for t in props if t.status in ("completed", "failed")]
+    base = {t.kind: t for t in trials if t.kind.startswith("baseline") and t.status in OUTCOMES}
+    done = [t for t in props if t.status in OUTCOMES]  # the laps driven to an outcome
+    lost = [t for t in trials if t.status in ("invalid", "abandoned", "interrupted")]
     sim = sim_cost(LF_SCENARIO)
     sim_costs = sim(np.array([t.theta for t in trials]))
     best = min((t for t in props if t.status == "completed"), key=lambda t: t.cost, default=None)
@@ -117,12 +153,14 @@ def report(session, s: DemoSettings, wall: float) -> dict[str, Any]:
                                        "theta": list(t.theta)}
 
     summary = {
-        "best": None if best is None else {**row(best), "lap": props.index(best) + 1},
+        "best": None if best is None else {**row(best), "lap": done.index(best) + 1},
         "baseline_manual": row(base.get("baseline-manual")),
         "baseline_sim": row(base.get("baseline-sim")),
         "laps": len(done),
         "failures": sum(t.status == "failed" for t in props),
-        "invalid_or_abandoned": sum(t.status in ("invalid", "abandoned", "interrupted") for t in props),
+        "invalid_or_abandoned": len(lost),
+        "lost_laps": [{"trial": t.number, "kind": t.kind, "status": t.status,
+                       "why": t.note or t.status} for t in lost],
         "wall_time_s": round(wall, 1),
         "car": CAR_SCENARIO,
         "lf_scenario": LF_SCENARIO,
@@ -132,7 +170,7 @@ def report(session, s: DemoSettings, wall: float) -> dict[str, Any]:
                                       ("best from sim", summary["baseline_sim"])) if v}
     if best is not None and refs:
         summary["best_beats_both_baselines"] = all(best.cost < c for c in refs.values() if c is not None)
-        first = next((i + 1 for i, t in enumerate(props)
+        first = next((i + 1 for i, t in enumerate(done)
                       if t.status == "completed" and all(t.cost < c for c in refs.values() if c)), None)
         summary["first_lap_better_than_both"] = first
     plot_sim_vs_true(trials, sim_costs, s.out / "fig8_sim_vs_true.png")
@@ -163,9 +201,14 @@ def run_demo(s: DemoSettings) -> dict[str, Any]:
     torch.set_num_threads(1)
     s.out.mkdir(exist_ok=True)  # the command line checked it (cliargs.output_dir)
     t0 = time.perf_counter()
-    session = open_session(s)
+    proposer = PrecomputedProposer()
+    proposer.warm_up()  # starts the worker now; stage 1 runs meanwhile
     try:
-        asyncio.run(run_stage2(session, s))
-        return report(session, s, time.perf_counter() - t0)
+        session = open_session(s, proposer)
+        try:
+            asyncio.run(run_stage2(session, s, proposer))
+            return report(session, s, time.perf_counter() - t0)
+        finally:
+            session.close()
     finally:
-        session.close()
+        proposer.close()

@@ -45,6 +45,9 @@ def run(args: argparse.Namespace) -> int:
         if b:
             print(f"\nbest: J = {b['cost']:.4f} at lap {b['lap']} of {summary['laps']}, "
                   f"{summary['failures']} failed laps, {summary['wall_time_s']:.0f} s")
+        if summary["lost_laps"]:
+            print(f"{len(summary['lost_laps'])} laps lost and driven again: " + "; ".join(
+                f"#{x['trial']} {x['why']}" for x in summary["lost_laps"]))
         print(f"report in {out}/ (summary.json, fig8_sim_vs_true.png, fig9_cost_per_query.png, "
               f"tab3.md, logs/)")
     say("open the console on this session: .venv/bin/hil-tune console --session " + str(s.session))

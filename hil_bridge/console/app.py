@@ -28,7 +28,7 @@ from textual.binding import Binding
 from textual.worker import WorkerCancelled, WorkerFailed
 
 from dbc.lap_contract import DT
-from hil_bridge.console.background import BackgroundClient, PrecomputedProposer
+from hil_bridge.console.background import BackgroundClient
 from hil_bridge.console.screens import (
     BaselineScreen,
     ConfirmWriteScreen,
@@ -49,6 +49,7 @@ from hil_bridge.console.widgets import (
     StatusBar,
 )
 from hil_bridge.heap_freeze import freeze_heap
+from hil_bridge.proposer_process import PrecomputedProposer
 from hil_bridge.recorder import Sample
 from hil_bridge.sim_objective import LF_SCENARIO
 from tuner.objective import cost_terms
