@@ -76,12 +76,19 @@ def rescore(result, weights) -> tuple[float, Any] | None:
 
 async def drive_trial(session, client, trial, *, log_dir: str | Path | None = None,
                       on_sample: Callable | None = None):
-    """mark running → drive the lap → tell the outcome. Returns ``(trial, lap_result)``."""
+    """mark running → drive the lap → tell the outcome. Returns ``(trial, lap_result)``.
+
+    If driving raises (a CAN error at ARM, a closed client), the trial is told ``invalid`` with
+    the error before it propagates: a trial left ``running`` would block the session until a
+    reopen. Only a cancellation (quitting mid-lap) leaves it running, to show as interrupted."""
     log_path = lap_log_path(log_dir, trial.number)
     session.mark_running(trial.number, str(log_path) if log_path else None)
     freeze_heap()  # no long GC pause may delay the heartbeat during the lap
     try:
         result = await client.run_lap(on_sample=on_sample)
+    except Exception as exc:
+        session.tell(trial.number, "invalid", note=f"lap error: {exc!r}")
+        raise
     finally:
         detach_lap_log(client)
     return tell_result(session, trial.number, result), result

@@ -27,3 +27,28 @@ async def test_a_long_gc_pass_during_the_lap_does_not_lose_the_heartbeat(
     assert result.status == "completed" and told.status == "completed", result.reason
     assert told.cost is not None and (tmp_path / f"lap_{trial.number:03d}.mcap").exists()
     assert len(long_gc_passes) >= 5 and max(long_gc_passes) < 0.1, long_gc_passes
+
+
+async def test_a_lap_that_cannot_be_driven_is_told_invalid_not_left_running(tmp_path: Path):
+    """A CAN error at ARM (here: the bus is gone) must not leave the trial ``running``."""
+    import can
+    import pytest
+
+    with Session.create(tmp_path / "s.db", SessionConfig(scenario="nominal")) as session, \
+            open_embedded_bus("test-vehicle", time_scale=10.0, heartbeat_timeout=1.0) as bus:
+        client = EcuClient(bus)
+        await client.start()
+        try:
+            trial = session.add_baseline("baseline-manual")
+            await write_trial(client, trial, log_dir=tmp_path)
+
+            def broken_send(*_args, **_kwargs):
+                raise can.CanOperationError("bus off")
+
+            bus.send = broken_send
+            with pytest.raises(Exception, match="bus off"):
+                await drive_trial(session, client, trial, log_dir=tmp_path)
+        finally:
+            await client.close()
+        after = session.trial(trial.number)
+    assert after.status == "invalid" and "bus off" in (after.note or "")
