@@ -66,7 +66,7 @@ def test_resume_drives_an_interrupted_baseline_again_and_counts_only_outcomes(tm
     with Session.open(path, readonly=True) as s:
         trials = s.trials()
     manuals = [t for t in trials if t.kind == "baseline-manual"]
-    assert [t.status for t in manuals][0] == "interrupted"
+    assert manuals[0].status == "interrupted"
     assert manuals[-1].status in ("completed", "failed")  # driven again until it had an outcome
     assert summary["baseline_manual"]["trial"] == manuals[-1].number
     assert summary["laps"] == 1
