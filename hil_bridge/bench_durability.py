@@ -86,7 +86,7 @@ def _completed(trials: list[dict[str, Any]]) -> dict[int, float]:
 
 
 def run_durability(*, kills: int = 50, laps: int = 6, seed: int = 0, workdir: Path,
-                   delay_range: tuple[float, float] = (1.0, 25.0),
+                   delay_range: tuple[float, float] = (0.0, 6.0),
                    progress: Callable[[str], None] = lambda _m: None) -> dict[str, Any]:
     """Kill the demo ``kills`` times at random moments, resume after each; the result dict."""
     rng = random.Random(seed)
@@ -156,20 +156,37 @@ STAGE1_SHARE = 0.2
 def _wait_for_kill(proc: subprocess.Popen, session: Path, rng: random.Random,
                    delay_range: tuple[float, float]) -> None:
     """Wait a random time before the kill: either within stage 1 (while no LF set is stored),
-    or a random time after the LF set is there — so the kills spread over stage 2's phases
-    rather than all landing in a stage 1 that a killed run starts again."""
+    or a random time after the run has started to change the session (its first stage-2 step),
+    so that kills spread over stage 2's phases rather than landing in start-up (imports, the
+    model worker's warm-up) or in a stage 1 that a killed run starts again."""
     state = _read(session)
     in_stage1 = state is None or not state[0]
     if in_stage1 and rng.random() < STAGE1_SHARE:
         deadline = time.monotonic() + rng.uniform(0.5, 8.0)
     else:
-        while proc.poll() is None and in_stage1:
-            time.sleep(0.1)
-            state = _read(session)
-            in_stage1 = state is None or not state[0]
+        start = state
+        while proc.poll() is None:
+            time.sleep(0.05)
+            now = _read(session)
+            if now is not None and now[0] and _stage2_step(start, now):
+                break
         deadline = time.monotonic() + rng.uniform(*delay_range)
     while time.monotonic() < deadline and proc.poll() is None:
-        time.sleep(0.02)
+        time.sleep(0.01)
+
+
+def _stage2_step(start, now) -> bool:
+    """Whether the session changed by the run's own work since ``start`` (not counting the
+    reopen that turns a killed run's ``running`` trial into ``interrupted``)."""
+    if start is None or not start[0]:
+        return True  # stage 1 has just stored the LF set
+    was = {t["number"]: t["status"] for t in start[1]}
+    for t in now[1]:
+        before = was.get(t["number"])
+        if before is None or (before != t["status"]
+                              and not (before == "running" and t["status"] == "interrupted")):
+            return True
+    return False
 
 
 def _check(completed_before: dict[int, float], after) -> list[dict[str, Any]]:
