@@ -234,6 +234,9 @@ class _Listener(can.Listener):
         self._client = client
 
     def on_message_received(self, msg: can.Message) -> None:
+        tap = self._client._tap
+        if tap is not None and tap.wants(msg):
+            tap.put(msg)  # XCP response for the writer's pyxcp master (still logged below)
         self._client._enqueue(msg)
 
     def on_error(self, exc: Exception) -> None:
@@ -255,7 +258,10 @@ class EcuClient:
         retries: int = 3,
         max_lost: int = 0,
         heartbeat_period: float = 0.1,
+        writer: Any = None,
     ) -> None:
+        """``writer``: None to write θ with the DBC's PARAM_SET handshake, or another write path
+        (:class:`~hil_bridge.xcp_writer.XcpParamWriter`: XCP on CAN with an A2L)."""
         if ack_timeout <= 0 or heartbeat_period <= 0:
             raise ValueError("ack_timeout and heartbeat_period must be > 0")
         if retries < 0 or max_lost < 0:
@@ -268,6 +274,8 @@ class EcuClient:
         self.max_lost = int(max_lost)
         self.heartbeat_period = float(heartbeat_period)
         self.codec = Codec()
+        self.writer = writer
+        self._tap = writer.bind(self._send) if writer is not None else None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._notifier: can.Notifier | None = None
         self._tasks: list[asyncio.Task[None]] = []
@@ -326,6 +334,8 @@ class EcuClient:
         for task in self._tasks:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
+        if self.writer is not None:
+            await asyncio.to_thread(self.writer.close)
         if self._notifier is not None:
             self._notifier.stop(timeout=1.0)
         if self.log is not None:
@@ -529,6 +539,9 @@ class EcuClient:
         applied = quantise(physical.tolist())
         self._confirmed = None
         t0 = time.monotonic()
+        if self.writer is not None:
+            self._confirmed = await self._write_with_writer(applied, t0)
+            return self._confirmed
         problems: list[str] = []
         for attempt in range(1, self.retries + 2):
             set_id = self._take_set_id()
@@ -577,6 +590,30 @@ class EcuClient:
                 raise ParamRejected(reason, set_id)
         raise AckTimeout(
             f"parameter set not confirmed after {self.retries + 1} attempts: " + "; ".join(problems)
+        )
+
+    async def _write_with_writer(self, applied: tuple[float, ...], t0: float) -> WriteResult:
+        """θ (quantised, inside the envelope) through ``self.writer``, read back by it."""
+        set_id = self._take_set_id()
+        protocol = getattr(self.writer, "protocol", "writer")
+        self._event(EventKind.PARAM_WRITE, {
+            "set_id": set_id, "attempt": 1, "protocol": protocol,
+            "theta_physical": list(applied), "set_crc": set_crc(set_id, applied),
+        })
+        try:
+            written = await self.writer.write(applied, set_id)
+        except Exception as exc:
+            self._event(EventKind.PARAM_ACK, {"set_id": set_id, "ok": False,
+                                              "protocol": protocol, "error": str(exc)})
+            raise
+        back = tuple(written.theta_physical)
+        self._event(EventKind.PARAM_ACK, {"set_id": set_id, "ok": True, "protocol": protocol,
+                                          "theta_physical": list(back)})
+        return WriteResult(
+            set_id=set_id,
+            theta=tuple(float(v) for v in np.clip(to_normalised(np.array(back)), 0, 1)),
+            theta_physical=back, set_crc=set_crc(set_id, back), attempts=1,
+            elapsed_s=time.monotonic() - t0,
         )
 
     @property

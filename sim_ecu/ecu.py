@@ -60,10 +60,12 @@ from dbc import (
 )
 from dbc.database import message
 from dbc.param_set import PARAM_NAMES, SAFE_SET_ID, ack_signals
+from dbc.xcp import CAN_ID_MASTER, CAN_ID_SLAVE, Err
 from sim_ecu.controller import THETA_TABLE, to_normalised, to_physical
 from sim_ecu.faults import NO_FAULTS, TELEMETRY_MESSAGES, FaultInjection, LapFaults
 from sim_ecu.lap import LapSample, LapSetup, SingleLap
 from sim_ecu.scenarios import Scenario, get_scenario
+from sim_ecu.xcp_slave import XcpSlave
 
 log = logging.getLogger(__name__)
 
@@ -242,6 +244,9 @@ class SimEcu:
         self.active_theta: tuple[float, ...] = SAFE_THETA
         self.fault_active = False
         self._confirmed = False  # the active set was written by the tool and acknowledged
+        #: XCP-on-CAN slave: the second way to write θ (dbc/xcp.py, dbc/hil_tuner.a2l)
+        self.xcp = XcpSlave(SAFE_THETA, check=self._xcp_check, commit=self._xcp_commit,
+                            active_set_id=lambda: self.active_set_id)
         self._lap: SingleLap | None = None
         self._lap_set_id = SAFE_SET_ID
         self._lap_time = 0.0
@@ -396,6 +401,7 @@ class SimEcu:
             self._end_lap(LapState.ABORTED, LapReason.HEARTBEAT_LOST)
         self.mode = EcuMode.FALLBACK
         self.active_set_id, self.active_theta, self._confirmed = SAFE_SET_ID, SAFE_THETA, False
+        self.xcp.load(SAFE_THETA)
         self.codec.reset_receiver()  # the tool that comes back may be a new process
         self.fault_active = True
         self._send_fault(FaultCode.HEARTBEAT_LOST_FALLBACK, True)
@@ -437,6 +443,12 @@ class SimEcu:
                 log.exception("sim-ecu: error handling %s", frame)
 
     def _on_frame(self, frame: can.Message, now: float) -> None:
+        if (frame.arbitration_id == CAN_ID_MASTER and not frame.is_extended_id
+                and not frame.is_error_frame):
+            for payload in self.xcp.handle(bytes(frame.data)):
+                self._send(can.Message(arbitration_id=CAN_ID_SLAVE, is_extended_id=False,
+                                       data=payload))
+            return
         if (frame.is_error_frame or frame.is_extended_id
                 or frame.arbitration_id not in self._tool_ids):
             self.stats.frames_ignored += 1
@@ -470,6 +482,7 @@ class SimEcu:
         if accepted:
             assert theta is not None
             self.active_set_id, self.active_theta, self._confirmed = set_id, theta, True
+            self.xcp.load(theta)
         signals = ack_signals(set_id, theta, reason)
         if accepted and self._wrong_crc_left:
             self._wrong_crc_left -= 1
@@ -478,6 +491,21 @@ class SimEcu:
             self._unanswered_left -= 1
             return
         self._send(self.codec.encode("PARAM_ACK", signals))
+
+    def _xcp_check(self, theta: tuple[float, ...]) -> Err | None:
+        """An XCP write to the calibration page: refused during a lap or outside the table."""
+        if self.state in _ACTIVE_STATES:
+            return Err.ERR_RESOURCE_TEMPORARY_NOT_ACCESSIBLE
+        if not _theta_in_table(theta):
+            return Err.ERR_OUT_OF_RANGE
+        return None
+
+    def _xcp_commit(self, set_id: int, theta: tuple[float, ...]) -> Err | None:
+        """``cal_set_id`` written over XCP: the page becomes the confirmed set ``set_id``."""
+        err = self._xcp_check(theta)
+        if err is None:
+            self.active_set_id, self.active_theta, self._confirmed = set_id, theta, True
+        return err
 
     # -- lap control -----------------------------------------------------------------------
 
