@@ -1,7 +1,7 @@
 """Offline replay: logged CAN frames back through the DBC, split into laps, re-scored.
 
-Reads our MCAP logs (raw-frame channel) and python-can's BLF, ASC and candump ``.log`` files, so
-laps recorded by any CAN tool can be scored. The frames go through the same :class:`dbc.Codec`
+Reads our MCAP logs (raw-frame channel), ASAM MDF 4 (``.mf4``) and python-can's BLF, ASC and
+candump ``.log`` files, so laps recorded by any CAN tool can be scored. The frames go through the same :class:`dbc.Codec`
 and the same :class:`~hil_bridge.recorder.LapRecorder` as live, so a replayed lap scores exactly
 as it did live. Laps are delimited by the ECU's LAP_STATUS: a lap starts when the state becomes
 RUNNING and ends at COMPLETED / FAILED / ABORTED; a log that ends mid-lap gives an "error" lap.
@@ -24,7 +24,7 @@ from tuner.objective import DEFAULT_WEIGHTS
 
 END_STATES = {LapState.COMPLETED: "completed", LapState.FAILED: "failed",
               LapState.ABORTED: "aborted"}
-PYTHON_CAN_SUFFIXES = (".blf", ".asc", ".log", ".trc", ".csv")
+PYTHON_CAN_SUFFIXES = (".blf", ".asc", ".log", ".trc", ".csv", ".mf4")
 
 
 class ReplayError(ValueError):
@@ -54,7 +54,7 @@ def read_frames(path: str | Path) -> tuple[Iterator[can.Message], object | None]
         except (McapLogError, OSError) as exc:
             raise ReplayError(f"{p}: not a readable MCAP log ({exc})") from None
     if suffix not in PYTHON_CAN_SUFFIXES:
-        raise ReplayError(f"{p}: unknown log format {suffix!r} (use .mcap, .blf, .asc or candump .log)")
+        raise ReplayError(f"{p}: unknown log format {suffix!r} (use .mcap, .mf4, .blf, .asc or candump .log)")
     try:
         return iter(can.LogReader(str(p))), None
     except Exception as exc:  # noqa: BLE001 - python-can raises many kinds for a bad file

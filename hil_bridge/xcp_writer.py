@@ -52,11 +52,23 @@ class XcpBusTap:
         self._send = send
         self._queue: queue.Queue[can.Message] = queue.Queue()
         self._filters: list[dict] | None = None
+        #: frames are passed on only while the writer talks to the ECU: answers to another
+        #: master on the bus (a calibration tool) must not be taken for ours later
+        self.active = False
 
     # fed by the client's Notifier thread
     def wants(self, msg: can.Message) -> bool:
-        return (msg.arbitration_id == self.rx_id and not msg.is_extended_id
+        return (self.active and msg.arbitration_id == self.rx_id and not msg.is_extended_id
                 and not msg.is_error_frame)
+
+    def open(self) -> None:
+        """Start passing frames on (stale ones dropped)."""
+        while True:
+            try:
+                self._queue.get_nowait()
+            except queue.Empty:
+                break
+        self.active = True
 
     def put(self, msg: can.Message) -> None:
         self._queue.put(msg)
@@ -163,6 +175,9 @@ class XcpParamWriter:
         t0 = time.monotonic()
         with self._lock:
             step = "CONNECT"
+            if self.tap is None:
+                raise XcpWriteError("XcpParamWriter is not bound to a client")
+            self.tap.open()
             try:
                 master = self._connected()
                 order, n = self.a2l.byte_order, 0
@@ -193,12 +208,12 @@ class XcpParamWriter:
                 self._drop()
                 raise XcpWriteError(f"no XCP response to {step} within {self.timeout:g} s",
                                     "TIMEOUT") from None
+            finally:
+                self.tap.active = False
         return XcpWrite(set_id, tuple(back[:-1]), n, time.monotonic() - t0)
 
     def _connected(self):
         if self._master is None:
-            if self.tap is None:
-                raise XcpWriteError("XcpParamWriter is not bound to a client")
             master = make_master(self.tap, self.a2l, timeout=self.timeout)
             try:
                 master.connect()
@@ -220,9 +235,28 @@ class XcpParamWriter:
         """DISCONNECT and stop pyxcp's listener thread (idempotent)."""
         with self._lock:
             master = self._master
-            if master is not None:
+            if master is not None and self.tap is not None:
+                self.tap.open()
                 try:
                     master.disconnect()
                 except Exception:  # noqa: BLE001, S110 - the ECU may be gone already
                     pass
+                self.tap.active = False
             self._drop()
+
+
+def make_writer(protocol: str, a2l: str | None = None) -> XcpParamWriter | None:
+    """The writer for ``--write-protocol`` (None: the DBC handshake); UserError if unusable."""
+    from dbc.a2l import A2lError
+    from hil_bridge.errors import UserError
+
+    if protocol == "dbc":
+        if a2l is not None:
+            raise UserError("--a2l applies only to --write-protocol xcp")
+        return None
+    if protocol != "xcp":
+        raise UserError(f"write protocol {protocol!r}: use dbc or xcp")
+    try:
+        return XcpParamWriter(a2l)
+    except A2lError as exc:
+        raise UserError(f"--a2l: {exc}") from None

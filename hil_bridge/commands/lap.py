@@ -48,7 +48,15 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="embedded car only: the simulated plant (default test-vehicle)")
     p.add_argument("--time-scale", type=non_negative_float, default=None,
                    help="embedded car only: 1 = real time, 0 = as fast as possible (default 0)")
-    p.add_argument("--log", metavar="F.mcap", help="write every frame and event to an MCAP log")
+    p.add_argument("--log", metavar="F.mcap", help="write every frame and event to an MCAP log "
+                   "(or an ASAM MDF 4 log for a .mf4 name)")
+    p.add_argument("--log-format", choices=("mcap", "mf4"), default=None,
+                   help="log format (default: by the --log suffix, MCAP otherwise)")
+    p.add_argument("--write-protocol", choices=("dbc", "xcp"), default="dbc",
+                   help="how θ is written: the DBC's PARAM_SET handshake (default) or XCP on CAN "
+                   "with the A2L's parameters, read back by upload before the lap is armed")
+    p.add_argument("--a2l", metavar="FILE",
+                   help="--write-protocol xcp: the ECU's A2L (default: the packaged hil_tuner.a2l)")
     p.add_argument("--envelope", metavar="SPEC",
                    help="narrower safe envelope, physical units: k_p=0:0.05,t_d=0.01:0.2 or JSON")
     p.add_argument("--timeout", type=positive_float, default=120.0,
@@ -70,11 +78,12 @@ def _check_args(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil_bridge.client import AckTimeout, ParamRejected, SyncEcuClient
+    from hil_bridge.client import ParamWriteError, SyncEcuClient
     from hil_bridge.embedded import DEFAULT_SCENARIO, open_bus, open_embedded_bus
     from hil_bridge.envelope import Envelope, EnvelopeError, EnvelopeSpecError
-    from hil_bridge.mcap_log import McapLogWriter
+    from hil_bridge.mdf_log import open_log
     from hil_bridge.realtime import freeze_heap
+    from hil_bridge.xcp_writer import make_writer
 
     _check_args(args)
     theta = parse_theta(args.theta)
@@ -85,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
     log_path = writable_path(args.log, "--log") if args.log else None
     scenario = check_scenario(args.scenario or DEFAULT_SCENARIO)
     time_scale = args.time_scale if args.time_scale is not None else 0.0
+    writer = make_writer(args.write_protocol, args.a2l)
 
     with ExitStack() as stack:
         if args.interface is None:
@@ -94,19 +104,20 @@ def run(args: argparse.Namespace) -> int:
             bus = open_bus(args.interface, args.channel, args.bitrate)
             stack.callback(bus.shutdown)
             where = f"{args.interface}:{args.channel}"
-        log = stack.enter_context(McapLogWriter(log_path)) if log_path else None
+        log = stack.enter_context(open_log(log_path, args.log_format)) if log_path else None
         client = stack.enter_context(
-            SyncEcuClient(bus, envelope=envelope, log=log, max_lost=args.max_lost)
+            SyncEcuClient(bus, envelope=envelope, log=log, max_lost=args.max_lost, writer=writer)
         )
         try:
             written = client.write_params(theta)
         except EnvelopeError as exc:
             raise UserError(f"refused by the safe envelope: {exc}") from None
-        except (AckTimeout, ParamRejected) as exc:
+        except ParamWriteError as exc:
             raise UserError(f"parameter write failed: {exc}") from None
         if not args.json:
-            print(f"{where}: set {written.set_id} confirmed after {written.attempts} "
-                  f"attempt(s); driving the lap …", file=sys.stderr)
+            how = "written over XCP and read back" if writer else \
+                f"confirmed after {written.attempts} attempt(s)"
+            print(f"{where}: set {written.set_id} {how}; driving the lap …", file=sys.stderr)
         on_sample, finish_progress = _progress_view()
         freeze_heap()  # no long GC pause may delay the heartbeat during the lap
         result = client.run_lap(on_sample=on_sample, timeout=args.timeout)
@@ -115,6 +126,7 @@ def run(args: argparse.Namespace) -> int:
     row = result.summary()
     if result.status == "failed":
         row["cost"] = args.failure_cost
+    row["write_protocol"] = args.write_protocol
     if log_path:
         row["log"] = str(log_path)
     if args.json:
