@@ -78,6 +78,7 @@ def _check_args(args: argparse.Namespace) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from hil_bridge.can_config import resolve_bus
     from hil_bridge.client import ParamWriteError, SyncEcuClient
     from hil_bridge.embedded import DEFAULT_SCENARIO, open_bus, open_embedded_bus
     from hil_bridge.envelope import Envelope, EnvelopeError, EnvelopeSpecError
@@ -95,15 +96,18 @@ def run(args: argparse.Namespace) -> int:
     scenario = check_scenario(args.scenario or DEFAULT_SCENARIO)
     time_scale = args.time_scale if args.time_scale is not None else 0.0
     writer = make_writer(args.write_protocol, args.a2l)
+    # --scenario / --time-scale ask for the embedded car; else python-can's configuration counts
+    embedded_asked = args.scenario is not None or args.time_scale is not None
+    choice = None if embedded_asked else resolve_bus(args.interface, args.channel)
 
     with ExitStack() as stack:
-        if args.interface is None:
+        if choice is None or choice.embedded:
             bus = stack.enter_context(open_embedded_bus(scenario, time_scale))
             where = f"simulated {scenario} (time scale {time_scale:g})"
         else:
-            bus = open_bus(args.interface, args.channel, args.bitrate)
+            bus = open_bus(choice.interface, choice.channel, args.bitrate)
             stack.callback(bus.shutdown)
-            where = f"{args.interface}:{args.channel}"
+            where = choice.describe()
         log = stack.enter_context(open_log(log_path, args.log_format)) if log_path else None
         client = stack.enter_context(
             SyncEcuClient(bus, envelope=envelope, log=log, max_lost=args.max_lost, writer=writer)
