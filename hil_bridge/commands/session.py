@@ -27,14 +27,24 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     export.add_argument("path", metavar="F.db", help="session file")
     export.add_argument("--csv", dest="csv_path", metavar="F", help="one row per trial")
     export.add_argument("--json", dest="json_path", metavar="F", help="config, LF set and trials")
+    export.add_argument("--dcm", dest="dcm_path", metavar="F.dcm",
+                        help="θ of one trial as a DCM parameter file (CANape/INCA import): "
+                        "physical values under the A2L names")
+    export.add_argument("--trial", type=int, metavar="N",
+                        help="with --dcm: the trial to export (default: the best completed one)")
+    export.add_argument("--a2l", metavar="FILE",
+                        help="with --dcm: the A2L whose names and units to use (default: packaged)")
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     from tuner.session import Session, SessionError
 
-    if args.session_command == "export" and not (args.csv_path or args.json_path):
-        raise UserError("export needs --csv F and/or --json F")
+    if args.session_command == "export" and not (args.csv_path or args.json_path
+                                                 or args.dcm_path):
+        raise UserError("export needs --csv F and/or --json F and/or --dcm F")
+    if args.session_command == "export" and not args.dcm_path and (args.trial or args.a2l):
+        raise UserError("--trial and --a2l go with --dcm")
     try:
         with Session.open(args.path, readonly=True) as session:
             if args.session_command == "show":
@@ -45,9 +55,36 @@ def run(args: argparse.Namespace) -> int:
                     session.export_csv(args.csv_path)
                 if args.json_path:
                     session.export_json(args.json_path)
+                if args.dcm_path:
+                    export_dcm(session, args.dcm_path, args.trial, args.a2l)
     except SessionError as exc:
         raise UserError(str(exc)) from None
     return 0
+
+
+def export_dcm(session, path: str, trial_no: int | None, a2l_path: str | None) -> None:
+    """One trial's θ, as the ECU applied it (physical, quantised), to a DCM file."""
+    import numpy as np
+
+    from dbc import quantise
+    from dbc.a2l import A2lError, load_a2l
+    from hil_bridge.cliargs import writable_path
+    from hil_bridge.dcm import write_dcm
+    from sim_ecu.controller import to_physical
+
+    trial = session.trial(trial_no) if trial_no is not None else session.best()
+    if trial is None:
+        raise UserError("the session has no completed trial; name one with --trial N")
+    try:
+        a2l = load_a2l(a2l_path)
+    except A2lError as exc:
+        raise UserError(f"--a2l: {exc}") from None
+    physical = quantise(to_physical(np.asarray(trial.theta, dtype=float)).tolist())
+    cost = f"J = {trial.cost:.6g}" if trial.cost is not None else "J unknown"
+    write_dcm(writable_path(path, "--dcm"), physical, a2l=a2l, comments=[
+        f"session {session.path}, trial {trial.number} ({trial.kind}, {trial.status}, {cost})",
+        "theta normalised: " + ", ".join(f"{v!r}" for v in trial.theta),
+    ])
 
 
 def _num(value: float | None, width: int = 8, digits: int = 4) -> str:
