@@ -36,6 +36,7 @@ class DemoSettings:
     seed: int = 0
     n_ipv: int = 40
     n_ei: int = 40
+    log_format: str = "mcap"  # per-lap logs: "mcap" or "mf4" (ASAM MDF 4)
 
 
 def say(msg: str) -> None:
@@ -71,8 +72,9 @@ def open_session(s: DemoSettings):
 
 
 async def _drive(session, client, trial, s: DemoSettings, label: str):
-    await write_trial(client, trial, log_dir=s.out / "logs")
-    t, _ = await drive_trial(session, client, trial, log_dir=s.out / "logs")
+    await write_trial(client, trial, log_dir=s.out / "logs", log_format=s.log_format)
+    t, _ = await drive_trial(session, client, trial, log_dir=s.out / "logs",
+                             log_format=s.log_format)
     j = f"{t.cost:.4f}" if t.cost is not None else "—"
     say(f"  lap {t.number:2d} {label:22s} {t.status:10s} J = {j}")
     return t

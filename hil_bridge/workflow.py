@@ -34,23 +34,26 @@ LAP_TO_OUTCOME = {"completed": "completed", "failed": "failed", "invalid": "inva
                   "timeout": "invalid", "error": "invalid"}
 
 
-def lap_log_path(log_dir: str | Path | None, trial_no: int) -> Path | None:
-    """Where trial n's MCAP log goes (one file per lap)."""
+def lap_log_path(log_dir: str | Path | None, trial_no: int,
+                 log_format: str = "mcap") -> Path | None:
+    """Where trial n's log goes (one file per lap; ``log_format`` "mcap" or "mf4")."""
     if log_dir is None:
         return None
-    return Path(log_dir) / f"lap_{trial_no:03d}.mcap"
+    return Path(log_dir) / f"lap_{trial_no:03d}.{log_format}"
 
 
-def attach_lap_log(client, log_dir: str | Path | None, trial_no: int) -> Path | None:
-    """Log everything on the bus from now on to trial n's MCAP file (closing a previous one), so
+def attach_lap_log(client, log_dir: str | Path | None, trial_no: int,
+                   log_format: str = "mcap") -> Path | None:
+    """Log everything on the bus from now on to trial n's log file (closing a previous one), so
     the file holds the θ write as well as the lap and replays on its own."""
-    from hil_bridge.mcap_log import McapLogWriter
+    from hil_bridge.mdf_log import open_log
 
     detach_lap_log(client)
-    path = lap_log_path(log_dir, trial_no)
+    path = lap_log_path(log_dir, trial_no, log_format)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        client.log = McapLogWriter(path, metadata={"trial": str(trial_no)})
+        options = {"metadata": {"trial": str(trial_no)}} if log_format == "mcap" else {}
+        client.log = open_log(path, log_format, **options)
     return path
 
 
@@ -60,9 +63,10 @@ def detach_lap_log(client) -> None:
         log.close()
 
 
-async def write_trial(client, trial, *, log_dir: str | Path | None = None) -> Any:
+async def write_trial(client, trial, *, log_dir: str | Path | None = None,
+                      log_format: str = "mcap") -> Any:
     """Write the trial's θ to the ECU (logging from here on) and wait for the matching ack."""
-    attach_lap_log(client, log_dir, trial.number)
+    attach_lap_log(client, log_dir, trial.number, log_format)
     return await client.write_params(np.asarray(trial.theta, dtype=float))
 
 
@@ -75,9 +79,9 @@ def rescore(result, weights) -> tuple[float, Any] | None:
 
 
 async def drive_trial(session, client, trial, *, log_dir: str | Path | None = None,
-                      on_sample: Callable | None = None):
+                      on_sample: Callable | None = None, log_format: str = "mcap"):
     """mark running → drive the lap → tell the outcome. Returns ``(trial, lap_result)``."""
-    log_path = lap_log_path(log_dir, trial.number)
+    log_path = lap_log_path(log_dir, trial.number, log_format)
     session.mark_running(trial.number, str(log_path) if log_path else None)
     freeze_heap()  # no long GC pause may delay the heartbeat during the lap
     try:

@@ -27,6 +27,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="embedded car only: lap speed-up (1 = real time, 0 = as fast as possible)")
     p.add_argument("--scenario", default="test-vehicle",
                    help="embedded car only: the simulated car (default test-vehicle)")
+    p.add_argument("--write-protocol", choices=("dbc", "xcp"), default="dbc",
+                   help="how θ is written: DBC PARAM_SET handshake (default) or XCP with the A2L")
+    p.add_argument("--a2l", metavar="FILE",
+                   help="--write-protocol xcp: the ECU's A2L (default: the packaged one)")
+    p.add_argument("--log-format", choices=("mcap", "mf4"), default="mcap",
+                   help="per-lap logs: MCAP (default) or ASAM MDF 4 (.mf4)")
     p.set_defaults(func=run)
 
 
@@ -48,9 +54,14 @@ def check_args(args: argparse.Namespace) -> Path:
 
 def run(args: argparse.Namespace) -> int:
     path = check_args(args)
+    from hil_bridge.can_config import resolve_bus
     from hil_bridge.console import ConsoleApp
 
-    app = ConsoleApp(path, interface=args.interface, channel=args.channel,
-                     time_scale=args.time_scale, scenario=args.scenario)
+    # no --interface: python-can's configuration (environment, config file), else the embedded car
+    choice = resolve_bus(args.interface, args.channel)
+    app = ConsoleApp(path, interface=choice.interface, channel=choice.channel,
+                     time_scale=args.time_scale, scenario=args.scenario,
+                     write_protocol=args.write_protocol, a2l=args.a2l,
+                     log_format=args.log_format, bus_source=choice.source)
     code = app.run()
     return int(code or 0)

@@ -26,6 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--ipv", type=int_at_least(0), default=40, help="stage-1 IPV runs (default 40)")
     p.add_argument("--ei", type=int_at_least(0), default=40, help="stage-1 EI runs (default 40)")
+    p.add_argument("--log-format", choices=("mcap", "mf4"), default="mcap",
+                   help="per-lap logs in OUT/logs: MCAP (default) or ASAM MDF 4 (.mf4)")
     p.add_argument("--json", action="store_true", help="print summary.json")
     p.set_defaults(func=run)
 
@@ -35,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     s = DemoSettings(out=out, session=Path(args.session) if args.session else out / "session.db",
                      laps=args.laps, time_scale=args.time_scale, seed=args.seed,
-                     n_ipv=args.ipv, n_ei=args.ei)
+                     n_ipv=args.ipv, n_ei=args.ei, log_format=args.log_format)
     summary = run_demo(s)
     if args.json:
         print_json(summary)

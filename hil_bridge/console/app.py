@@ -104,9 +104,16 @@ class ConsoleApp(App):
         log_dir: str | Path | None = None,
         stage1_init: int = 8,
         car_options: Mapping[str, Any] | None = None,
+        write_protocol: str = "dbc",
+        a2l: str | None = None,
+        log_format: str = "mcap",
+        bus_source: str | None = None,
     ) -> None:
         """``car_options`` go to :func:`hil_bridge.embedded.embedded_car` (tests relax its
-        heartbeat watchdog on a loaded machine); they need the embedded car."""
+        heartbeat watchdog on a loaded machine); they need the embedded car.
+        ``write_protocol`` "dbc" or "xcp" (with ``a2l``, default the packaged one);
+        ``log_format`` of the per-lap logs "mcap" or "mf4"; ``bus_source`` says where the
+        interface and channel came from (status bar; default: the command line)."""
         super().__init__()
         if (interface is None) != (channel is None):
             raise ValueError("give both interface and channel, or neither (embedded car)")
@@ -121,6 +128,12 @@ class ConsoleApp(App):
             self.session_path.stem + "_logs")
         self.stage1_init = stage1_init
         self.car_options = dict(car_options or {})
+        from hil_bridge.xcp_writer import make_writer
+
+        make_writer(write_protocol, a2l)  # fail now (UserError) on an unusable A2L
+        self.write_protocol, self.a2l, self.log_format = write_protocol, a2l, log_format
+        self.bus_source = bus_source or ("embedded default" if interface is None
+                                         else "command line")
         self.session: Session | None = None
         self.client: Any = None
         self._resources = ExitStack()  # the embedded car or the real bus
@@ -238,7 +251,10 @@ class ConsoleApp(App):
                 bus = open_bus(self.interface, self.channel)
                 self._resources.callback(bus.shutdown)
             self.bus = bus
-            client = BackgroundClient(bus, envelope=envelope)
+            from hil_bridge.xcp_writer import make_writer
+
+            client = BackgroundClient(bus, envelope=envelope,
+                                      writer=make_writer(self.write_protocol, self.a2l))
             self._client_to_close = client
             await client.start()
         except UserError as exc:
@@ -368,15 +384,17 @@ class ConsoleApp(App):
         self.ack_text = Text(f"writing trial {trial.number}…", style="yellow")
         self.show_ecu()
         try:
-            result = await write_trial(self.client, trial, log_dir=self.log_dir)
+            result = await write_trial(self.client, trial, log_dir=self.log_dir,
+                                       log_format=self.log_format)
         except (ParamWriteError, EnvelopeError, ClientStateError, can.CanError) as exc:
             self.ack_text = Text(f"NOT confirmed: {exc}", style="bold red")
             self.report_error(f"write of trial {trial.number} failed: {exc}")
         else:
             self.confirmed = result
             self._set_trials[result.set_id] = trial.number
-            self.ack_text = Text(f"confirmed: set {result.set_id}, CRC 0x{result.set_crc:08X} "
-                                 f"matches ({result.attempts} attempt(s))", style="bold green")
+            how = ("written over XCP, read back by upload" if self.write_protocol == "xcp" else
+                   f"CRC 0x{result.set_crc:08X} matches ({result.attempts} attempt(s))")
+            self.ack_text = Text(f"confirmed: set {result.set_id}, {how}", style="bold green")
         finally:
             self._set_busy(None)
 
@@ -399,12 +417,13 @@ class ConsoleApp(App):
 
         session = self.session
         assert session is not None
-        self.last_log = lap_log_path(self.log_dir, trial.number)
+        self.last_log = lap_log_path(self.log_dir, trial.number, self.log_format)
         self.lap_text = Text(f"trial {trial.number} running", style="bold cyan")
         self.trial = trial
         try:
             told, result = await drive_trial(session, self.client, trial, log_dir=self.log_dir,
-                                             on_sample=self._on_sample)
+                                             on_sample=self._on_sample,
+                                             log_format=self.log_format)
         except (NoConfirmedSet, ClientStateError, SessionError, can.CanError) as exc:
             # the lap's outcome is unknown: the trial stays open, the operator sees why
             self.report_error(f"lap of trial {trial.number} failed to run: {exc}")
@@ -633,7 +652,8 @@ class ConsoleApp(App):
             where = f"virtual:{channel} (embedded {self.scenario} ×{self.time_scale:g})"
         else:
             where = f"{self.interface}:{self.channel}"
-        parts: list[Any] = [(where, "bold")]
+        source = f" [{self.bus_source}; θ via {self.write_protocol.upper()}]"
+        parts: list[Any] = [(where, "bold"), source]
         if self.client is None:
             parts.append((f"  not connected: {self.connect_text}", "bold red"))
         else:
