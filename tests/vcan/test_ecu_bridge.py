@@ -315,6 +315,41 @@ def test_a_parameter_write_is_acknowledged_with_the_crc_of_the_applied_set(
     assert heartbeat.signals["mode"] == EcuMode.NORMAL
 
 
+# -- 1b. the same write over XCP on CAN (pyxcp master, the packaged A2L) ---------------------------
+
+
+def test_an_xcp_write_is_applied_and_read_back_over_socketcan(
+    ecu_process, open_bus, vcan_channel: str
+) -> None:
+    """θ written by the bridge's pyxcp master to the ECU process's XCP slave over vcan0: the ECU
+    announces the set in HB_ECU, and an independent socket sees only positive XCP responses."""
+    from dbc.xcp import CAN_ID_MASTER, CAN_ID_SLAVE, PID_RES
+    from hil_bridge.xcp_writer import XcpParamWriter
+
+    applied = quantise(to_physical(np.array(THETA)).tolist())
+    xcp_ids = [{"can_id": i, "can_mask": 0x7FF, "extended": False}
+               for i in (CAN_ID_MASTER, CAN_ID_SLAVE)]
+    raw = can.Bus(interface="socketcan", channel=vcan_channel, can_filters=xcp_ids)
+    try:
+        with (
+            BusWatch(vcan_channel, "HB_ECU") as watch,
+            SyncEcuClient(open_bus(), writer=XcpParamWriter(timeout=2.0)) as client,
+        ):
+            written = client.write_params(THETA)
+            watch.wait_for("HB_ECU", active_set_id=written.set_id, timeout=5.0)
+        frames = []
+        while (frame := raw.recv(0.5)) is not None:
+            frames.append(frame)
+    finally:
+        raw.shutdown()
+    assert written.theta_physical == tuple(applied)
+    commands = [f for f in frames if f.arbitration_id == CAN_ID_MASTER]
+    answers = [f for f in frames if f.arbitration_id == CAN_ID_SLAVE]
+    # CONNECT, SET_MTA, 7 DOWNLOADs, 7 SHORT_UPLOADs, DISCONNECT: one answer each, all positive
+    assert len(commands) == len(answers) == 17
+    assert all(f.data[0] == PID_RES for f in answers)
+
+
 # -- 2 and 6. one full lap, captured by candump, with bad frames injected by cansend ---------------
 #
 # The bridge here is this test process (SyncEcuClient, no MCAP log), which also gives the
