@@ -111,3 +111,68 @@ def error_name(code: int) -> str:
         return Err(code).name
     except ValueError:
         return f"0x{code:02X}"
+
+
+class XcpSetTracker:
+    """Follows an XCP master's calibration writes in a bus log (commands and the slave's answers)
+    and yields the parameter sets the ECU applied, so a replayed XCP lap knows its θ as a
+    replayed DBC lap does. Uses the memory map above (the packaged A2L's).
+
+    Answers are paired with commands in order (XCP is strictly request / response, but a log
+    written by the master may show a command before the answer to the previous one)."""
+
+    def __init__(self) -> None:
+        import collections
+        import struct
+
+        self._unpack = struct.unpack_from
+        self.page: dict[int, int] = {}  # address → byte, as acknowledged by the slave
+        self._mta = 0
+        #: per command awaiting its answer(s): (answer frames expected, write (address, data))
+        self._pending: collections.deque[list] = collections.deque()
+        self.sets: dict[int, dict[str, float]] = {}  # set id → physical θ by name
+
+    def feed(self, arbitration_id: int, data: bytes) -> int | None:
+        """One frame; returns the set id when this frame completed an applied set."""
+        if arbitration_id == CAN_ID_MASTER and data:
+            self._command(data)
+            return None
+        if arbitration_id != CAN_ID_SLAVE or not data or not self._pending:
+            return None
+        entry = self._pending[0]
+        entry[0] -= 1
+        if entry[0] <= 0 or data[0] != PID_RES:
+            self._pending.popleft()
+        write = entry[1]
+        if write is None or data[0] != PID_RES:
+            return None  # not a write, or refused: the ECU changed nothing
+        address, payload = write
+        for i, byte in enumerate(payload):
+            self.page[address + i] = byte
+        if not address <= SET_ID_ADDRESS < address + len(payload):
+            return None
+        set_id = self.page[SET_ID_ADDRESS]
+        self.sets[set_id] = {
+            n: to_phys(int.from_bytes(bytes(self.page.get(a + i, 0) for i in range(PARAM_SIZE)),
+                                      "little"))
+            for n, a in PARAM_ADDRESSES.items()
+        }
+        return set_id
+
+    def _command(self, data: bytes) -> None:
+        cmd, answers, write = data[0], 1, None
+        n = data[1] if len(data) > 1 else 0
+        if cmd == Cmd.SET_MTA and len(data) >= 8:
+            self._mta = self._unpack("<I", data, 4)[0]
+        elif cmd == Cmd.DOWNLOAD and len(data) >= 2 + n:
+            write = (self._mta, bytes(data[2:2 + n]))
+            self._mta += n
+        elif cmd == Cmd.SHORT_DOWNLOAD and len(data) >= 8 + n:
+            address = self._unpack("<I", data, 4)[0]
+            write, self._mta = (address, bytes(data[8:8 + n])), address + n
+        elif cmd == Cmd.SHORT_UPLOAD and len(data) >= 8:
+            self._mta = self._unpack("<I", data, 4)[0] + n
+        elif cmd == Cmd.UPLOAD:
+            answers = max(1, -(-n // (MAX_CTO - 1)))  # block mode beyond MAX_CTO - 1 bytes
+            self._mta += n
+        self._pending.append([answers, write])

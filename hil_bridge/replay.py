@@ -5,7 +5,8 @@ candump ``.log`` files, so laps recorded by any CAN tool can be scored. The fram
 and the same :class:`~hil_bridge.recorder.LapRecorder` as live, so a replayed lap scores exactly
 as it did live. Laps are delimited by the ECU's LAP_STATUS: a lap starts when the state becomes
 RUNNING and ends at COMPLETED / FAILED / ABORTED; a log that ends mid-lap gives an "error" lap.
-θ is recovered from the tool's PARAM_SET frames of the set the lap ran with.
+θ is recovered from the tool's PARAM_SET frames of the set the lap ran with, or from its XCP
+writes (:class:`dbc.xcp.XcpSetTracker`) when θ went over XCP.
 """
 
 from __future__ import annotations
@@ -77,10 +78,12 @@ def _safe(frames: Iterable[can.Message], path: str) -> Iterator[can.Message]:
 def split_laps(frames: Iterable[can.Message], *, weights=DEFAULT_WEIGHTS, max_lost: int = 0,
                path: str = "log") -> list[ReplayedLap]:
     """Every lap in a frame stream, scored with ``weights``."""
+    from dbc.xcp import CAN_ID_MASTER, CAN_ID_SLAVE, XcpSetTracker
     from sim_ecu.controller import THETA_TABLE, to_normalised
 
     codec = Codec()
     sets: dict[int, dict[str, float]] = {}  # set id → physical θ written by the tool
+    xcp = XcpSetTracker()  # sets written over XCP instead of PARAM_SET
     partial: dict[int, dict[str, float]] = {}
     laps: list[ReplayedLap] = []
     rec: LapRecorder | None = None
@@ -88,6 +91,11 @@ def split_laps(frames: Iterable[can.Message], *, weights=DEFAULT_WEIGHTS, max_lo
     start = 0.0
     names = [t.name for t in THETA_TABLE]
     for frame in _safe(frames, path):
+        if frame.arbitration_id in (CAN_ID_MASTER, CAN_ID_SLAVE) and not frame.is_extended_id:
+            sid = xcp.feed(frame.arbitration_id, bytes(frame.data))
+            if sid is not None:
+                sets[sid] = xcp.sets[sid]
+            continue
         d = codec.decode(frame)
         if d is None:
             continue

@@ -252,11 +252,17 @@ def test_envelope_and_ecu_refusals_on_the_xcp_path():
             assert car.ecu.active_set_id != 9
 
 
-def test_lap_cli_write_protocol_xcp(capsys, tmp_path):
+def test_lap_cli_write_protocol_xcp_and_its_replay(capsys, tmp_path):
+    from hil_bridge.replay import replay_file
+
+    log = tmp_path / "xcp.mcap"
     code = main(["lap", "--theta", ",".join(map(str, GOOD)), "--write-protocol", "xcp",
-                 "--scenario", "nominal", "--json"])
+                 "--scenario", "nominal", "--log", str(log), "--json"])
     row = json.loads(capsys.readouterr().out)
     assert code == 0 and row["status"] == "completed" and row["write_protocol"] == "xcp"
+    (lap,), _ = replay_file(log)  # θ recovered from the logged XCP writes, J as live
+    assert lap.result.theta_physical == quantise(to_physical(np.array(GOOD)).tolist())
+    assert lap.result.cost == pytest.approx(row["cost"], rel=1e-12)
     missing = tmp_path / "none.a2l"
     assert main(["lap", "--theta", ",".join(map(str, GOOD)), "--write-protocol", "xcp",
                  "--a2l", str(missing)]) == 2
