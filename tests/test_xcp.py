@@ -252,17 +252,27 @@ def test_envelope_and_ecu_refusals_on_the_xcp_path():
             assert car.ecu.active_set_id != 9
 
 
-def test_lap_cli_write_protocol_xcp_and_its_replay(capsys, tmp_path):
+def test_an_xcp_lap_replays_with_its_theta_and_j(tmp_path):
+    from hil_bridge.mcap_log import McapLogWriter
     from hil_bridge.replay import replay_file
 
     log = tmp_path / "xcp.mcap"
-    code = main(["lap", "--theta", ",".join(map(str, GOOD)), "--write-protocol", "xcp",
-                 "--scenario", "nominal", "--log", str(log), "--json"])
-    row = json.loads(capsys.readouterr().out)
-    assert code == 0 and row["status"] == "completed" and row["write_protocol"] == "xcp"
+    with (embedded_car("nominal", 0.0, heartbeat_timeout=1.0) as car,
+          McapLogWriter(log) as writer,
+          SyncEcuClient(car.bus, log=writer, writer=XcpParamWriter()) as client):
+        written = client.write_params(GOOD)
+        live = client.run_lap(timeout=60)
+    assert live.status == "completed", live.summary()
     (lap,), _ = replay_file(log)  # θ recovered from the logged XCP writes, J as live
-    assert lap.result.theta_physical == quantise(to_physical(np.array(GOOD)).tolist())
-    assert lap.result.cost == pytest.approx(row["cost"], rel=1e-12)
+    assert lap.result.theta_physical == written.theta_physical
+    assert lap.result.cost == pytest.approx(live.cost, rel=1e-12)
+
+
+def test_lap_cli_write_protocol_xcp(capsys, tmp_path):
+    code = main(["lap", "--theta", ",".join(map(str, GOOD)), "--write-protocol", "xcp",
+                 "--scenario", "nominal", "--json"])
+    row = json.loads(capsys.readouterr().out)
+    assert code == 0 and row["status"] == "completed" and row["write_protocol"] == "xcp", row
     missing = tmp_path / "none.a2l"
     assert main(["lap", "--theta", ",".join(map(str, GOOD)), "--write-protocol", "xcp",
                  "--a2l", str(missing)]) == 2
