@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import logging
 import struct
+import time
 
 import numpy as np
 import pytest
@@ -278,3 +279,33 @@ def test_lap_cli_write_protocol_xcp(capsys, tmp_path):
                  "--a2l", str(missing)]) == 2
     assert "cannot read" in capsys.readouterr().err
     assert main(["lap", "--theta", ",".join(map(str, GOOD)), "--a2l", str(missing)]) == 2
+
+
+def test_a_calibration_write_during_a_lap_is_refused_and_changes_nothing():
+    from concurrent.futures import ThreadPoolExecutor
+
+    from pyxcp.types import XcpResponseError
+
+    from dbc import LapState
+
+    with (embedded_car("nominal", 10.0, heartbeat_timeout=1.0) as car,
+          SyncEcuClient(car.bus) as client, ThreadPoolExecutor(1) as pool):
+        written = client.write_params(GOOD)  # the DBC path; XCP sees the same set
+        lap = pool.submit(client.run_lap, timeout=60)
+        deadline = time.monotonic() + 10
+        while car.ecu.state != LapState.RUNNING and time.monotonic() < deadline:
+            time.sleep(0.01)
+        master = _pyxcp_master(car.channel)
+        try:
+            assert _upload_theta(master) == written.theta_physical
+            k_p = load_a2l()["k_p"]
+            master.setMta(k_p.address)
+            with pytest.raises(XcpResponseError) as err:
+                master.download(k_p.encode(0.01))
+            assert int(err.value.get_error_code()) == Err.ERR_RESOURCE_TEMPORARY_NOT_ACCESSIBLE
+            assert car.ecu.active_theta == written.theta_physical
+            master.disconnect()
+        finally:
+            master.close()
+            client.abort()
+        assert lap.result().status == "aborted"
