@@ -12,6 +12,10 @@ import pkgutil
 import sys
 from typing import NoReturn
 
+from hil_bridge.lazy_mdf import defer_asammdf
+
+defer_asammdf()  # before anything imports can: asammdf costs ~1 s per process, only MF4 needs it
+
 from hil_bridge import commands
 from hil_bridge.errors import UserError
 

@@ -61,9 +61,11 @@ class MdfLogWriter:
     """An MDF 4 log of every frame (see the module doc)."""
 
     def __init__(self, path: str | os.PathLike[str], *, attach_dbc: bool = True) -> None:
-        from can.io.mf4 import MF4Writer
-
         from dbc import dbc_path
+        from hil_bridge.lazy_mdf import ensure_asammdf
+
+        ensure_asammdf()
+        from can.io.mf4 import MF4Writer
 
         self.path = Path(path)
         self._writer = MF4Writer(str(self.path), database=str(dbc_path()) if attach_dbc else None)

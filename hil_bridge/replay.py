@@ -56,6 +56,10 @@ def read_frames(path: str | Path) -> tuple[Iterator[can.Message], object | None]
             raise ReplayError(f"{p}: not a readable MCAP log ({exc})") from None
     if suffix not in PYTHON_CAN_SUFFIXES:
         raise ReplayError(f"{p}: unknown log format {suffix!r} (use .mcap, .mf4, .blf, .asc or candump .log)")
+    if suffix == ".mf4":
+        from hil_bridge.lazy_mdf import ensure_asammdf
+
+        ensure_asammdf()
     try:
         return iter(can.LogReader(str(p))), None
     except Exception as exc:  # noqa: BLE001 - python-can raises many kinds for a bad file

@@ -80,3 +80,33 @@ def test_log_format_choice(tmp_path):
     with open_log(tmp_path / "x.dat", "mf4") as log:
         assert isinstance(log, MdfLogWriter)
     assert (tmp_path / "x.dat").stat().st_size > 0
+
+
+def test_the_command_line_defers_asammdf_and_still_writes_and_replays_mf4(tmp_path):
+    """python-can imports asammdf (and pandas) at ``import can``, ~1 s per process: the CLI and
+    the ECU process defer it until an .mf4 is written or read."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from asammdf import MDF
+
+    root = Path(__file__).resolve().parents[1]
+    probe = ("import sys; import hil_bridge.cli; hil_bridge.cli.build_parser(); "
+             "import sim_ecu.ecu; print(bool(sys.modules.get('asammdf')))")
+    out = subprocess.run([sys.executable, "-c", probe], cwd=root, capture_output=True,
+                         text=True, check=True)
+    assert out.stdout.strip() == "False"
+    log = tmp_path / "lap.mf4"
+    lap = subprocess.run([sys.executable, "-m", "hil_bridge.cli", "lap", "--theta", GOOD,
+                          "--scenario", "nominal", "--log", str(log), "--json"],
+                         cwd=root, capture_output=True, text=True)
+    assert lap.returncode == 0, lap.stderr
+    row = json.loads(lap.stdout)
+    with MDF(str(log)) as mdf:
+        ids = mdf.get("CAN_DataFrame.ID").samples
+        assert int(np.sum(ids == message("TELEM_STEER").frame_id)) == row["n_samples"]
+    rep = subprocess.run([sys.executable, "-m", "hil_bridge.cli", "replay", str(log), "--json"],
+                         cwd=root, capture_output=True, text=True)
+    assert rep.returncode == 0, rep.stderr
+    assert json.loads(rep.stdout)["laps"][0]["cost"] == pytest.approx(row["cost"], rel=1e-9)
