@@ -100,13 +100,13 @@ def test_the_command_line_defers_asammdf_and_still_writes_and_replays_mf4(tmp_pa
     log = tmp_path / "lap.mf4"
     lap = subprocess.run([sys.executable, "-m", "hil_bridge.cli", "lap", "--theta", GOOD,
                           "--scenario", "nominal", "--log", str(log), "--json"],
-                         cwd=root, capture_output=True, text=True)
+                         check=False, cwd=root, capture_output=True, text=True)
     assert lap.returncode == 0, lap.stderr
     row = json.loads(lap.stdout)
     with MDF(str(log)) as mdf:
         ids = mdf.get("CAN_DataFrame.ID").samples
         assert int(np.sum(ids == message("TELEM_STEER").frame_id)) == row["n_samples"]
     rep = subprocess.run([sys.executable, "-m", "hil_bridge.cli", "replay", str(log), "--json"],
-                         cwd=root, capture_output=True, text=True)
+                         check=False, cwd=root, capture_output=True, text=True)
     assert rep.returncode == 0, rep.stderr
     assert json.loads(rep.stdout)["laps"][0]["cost"] == pytest.approx(row["cost"], rel=1e-9)
