@@ -13,6 +13,10 @@ import sys
 from typing import NoReturn
 
 from dbc.errors import HilTunerError
+from hil_bridge.lazy_mdf import defer_asammdf
+
+defer_asammdf()  # before anything imports can: asammdf costs ~1 s per process, only MF4 needs it
+
 from hil_bridge import commands
 
 

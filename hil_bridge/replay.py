@@ -1,12 +1,13 @@
 """Offline replay: logged CAN frames back through the DBC, split into laps, re-scored.
 
-Reads our MCAP logs (raw-frame channel) and python-can's BLF, ASC and candump ``.log`` files, so
-laps recorded by any CAN tool can be scored. The frames go through the same :class:`dbc.Codec`
+Reads our MCAP logs (raw-frame channel), ASAM MDF 4 (``.mf4``) and python-can's BLF, ASC and
+candump ``.log`` files, so laps recorded by any CAN tool can be scored. The frames go through the same :class:`dbc.Codec`
 and the same :class:`~hil_bridge.recorder.LapRecorder` as live, so a replayed lap scores exactly
 as it did live. Laps are delimited by the ECU's LAP_STATUS: a lap starts when the state becomes
 RUNNING and ends at COMPLETED / FAILED / ABORTED; a log that ends mid-lap gives an "error" lap.
 θ is recovered from the tool's PARAM_SET frames of the set the lap ran with, reassembled by the
-ECU's own :class:`dbc.ParamSetAssembler` (a set the ECU would have refused is not taken).
+ECU's own :class:`dbc.ParamSetAssembler` (a set the ECU would have refused is not taken), or
+from its XCP writes (:class:`dbc.xcp.XcpSetTracker`) when θ went over XCP.
 """
 
 from __future__ import annotations
@@ -21,13 +22,13 @@ import numpy as np
 
 from dbc import Codec, LapReason, LapState, ParamSetAssembler
 from dbc.errors import HilTunerError
-from dbc.theta import to_normalised
+from dbc.theta import THETA_NAMES, to_normalised
 from hil_bridge.recorder import LapRecorder, LapResult, decode_stats_delta
 from tuner.objective import DEFAULT_WEIGHTS
 
 END_STATES = {LapState.COMPLETED: "completed", LapState.FAILED: "failed",
               LapState.ABORTED: "aborted"}
-PYTHON_CAN_SUFFIXES = (".blf", ".asc", ".log", ".trc", ".csv")
+PYTHON_CAN_SUFFIXES = (".blf", ".asc", ".log", ".trc", ".csv", ".mf4")
 
 
 class ReplayError(HilTunerError, ValueError):
@@ -57,7 +58,11 @@ def read_frames(path: str | Path) -> tuple[Iterator[can.Message], object | None]
         except (McapLogError, OSError) as exc:
             raise ReplayError(f"{p}: not a readable MCAP log ({exc})") from None
     if suffix not in PYTHON_CAN_SUFFIXES:
-        raise ReplayError(f"{p}: unknown log format {suffix!r} (use .mcap, .blf, .asc or candump .log)")
+        raise ReplayError(f"{p}: unknown log format {suffix!r} (use .mcap, .mf4, .blf, .asc or candump .log)")
+    if suffix == ".mf4":
+        from hil_bridge.lazy_mdf import ensure_asammdf
+
+        ensure_asammdf()
     try:
         return iter(can.LogReader(str(p))), None
     except Exception as exc:  # noqa: BLE001 - python-can raises many kinds for a bad file
@@ -80,14 +85,22 @@ def _safe(frames: Iterable[can.Message], path: str) -> Iterator[can.Message]:
 def split_laps(frames: Iterable[can.Message], *, weights=DEFAULT_WEIGHTS, max_lost: int = 0,
                path: str = "log") -> list[ReplayedLap]:
     """Every lap in a frame stream, scored with ``weights``."""
+    from dbc.xcp import CAN_ID_MASTER, CAN_ID_SLAVE, XcpSetTracker
+
     codec = Codec()
     assembler = ParamSetAssembler()
     sets: dict[int, tuple[float, ...]] = {}  # set id → physical θ written by the tool
+    xcp = XcpSetTracker()  # sets written over XCP instead of PARAM_SET
     laps: list[ReplayedLap] = []
     rec: LapRecorder | None = None
     stats0 = None
     start = 0.0
     for frame in _safe(frames, path):
+        if frame.arbitration_id in (CAN_ID_MASTER, CAN_ID_SLAVE) and not frame.is_extended_id:
+            sid = xcp.feed(frame.arbitration_id, bytes(frame.data))
+            if sid is not None:
+                sets[sid] = tuple(xcp.sets[sid][n] for n in THETA_NAMES)
+            continue
         d = codec.decode(frame)
         if d is None:
             continue

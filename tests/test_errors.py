@@ -4,21 +4,25 @@ from __future__ import annotations
 
 import pytest
 
+from dbc.a2l import A2lError
 from dbc.bus import BusError
 from dbc.codec import EncodeError
 from dbc.errors import HilTunerError
 from hil_bridge.client import AckTimeout, ClientStateError, NoConfirmedSet, ParamRejected
+from hil_bridge.dcm import DcmError
 from hil_bridge.envelope import EnvelopeError, EnvelopeSpecError
 from hil_bridge.errors import UserError
 from hil_bridge.mcap_log import McapLogError
 from hil_bridge.replay import ReplayError
+from hil_bridge.xcp_writer import XcpWriteError
 from sim_ecu.ecu import SimEcuError
+from sim_ecu.xcp_slave import XcpError
 from tuner.lf_dataset import LFDatasetError
 from tuner.store import SessionError
 
 ERRORS = (BusError, EncodeError, AckTimeout, ClientStateError, NoConfirmedSet, ParamRejected,
           EnvelopeError, EnvelopeSpecError, UserError, McapLogError, ReplayError, SimEcuError,
-          LFDatasetError, SessionError)
+          LFDatasetError, SessionError, A2lError, DcmError, XcpWriteError, XcpError)
 
 
 @pytest.mark.parametrize("cls", ERRORS, ids=lambda c: c.__name__)

@@ -14,7 +14,8 @@ CAR_PATH = (
     "hil_bridge.mcap_log", "hil_bridge.stage2", "hil_bridge.cliargs", "hil_bridge.commands.lap",
     "hil_bridge.commands.console", "hil_bridge.commands.replay", "hil_bridge.commands.session",
     "hil_bridge.console.app", "hil_bridge.console.screens", "hil_bridge.console.widgets",
-    "dbc.bus", "dbc.codec", "dbc.param_set",
+    "dbc.bus", "dbc.codec", "dbc.param_set", "dbc.xcp", "dbc.a2l", "hil_bridge.xcp_writer",
+    "hil_bridge.mdf_log", "hil_bridge.dcm", "hil_bridge.can_config",
 )
 
 
