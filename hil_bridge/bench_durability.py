@@ -106,6 +106,9 @@ def run_durability(*, kills: int = 50, laps: int = 6, seed: int = 0, workdir: Pa
                                 start_new_session=True)
         _wait_for_kill(proc, session, rng, delay_range)
         if proc.poll() is not None:  # the run finished before the kill: start the job afresh
+            if proc.returncode != 0:
+                raise RuntimeError(f"the demo failed on its own (exit {proc.returncode}): run "
+                                   f"{' '.join(cmd)} to see why")
             runs_finished += 1
             after = _read(session)
             lost += _check(completed_before, after)

@@ -25,12 +25,16 @@ def register(bsub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from hil_bridge.bench_durability import run_durability
+    from hil_bridge.errors import UserError
 
     out_path(args)
     with tempfile.TemporaryDirectory(prefix="hil-durability-") as work:
-        res = run_durability(kills=args.kills, laps=args.laps, seed=args.seed, workdir=Path(work),
-                             progress=lambda m: print("[durability] " + m, file=sys.stderr,
-                                                      flush=True))
+        try:
+            res = run_durability(kills=args.kills, laps=args.laps, seed=args.seed,
+                                 workdir=Path(work), progress=lambda m: print(
+                                     "[durability] " + m, file=sys.stderr, flush=True))
+        except RuntimeError as exc:
+            raise UserError(str(exc)) from None
     if not args.json:
         print(f"{res['kills']} kills {res['kills_by_phase']}: {res['completed_lost']} completed "
               f"laps lost, {res['duplicated']} duplicated, final outcomes ok: "
