@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from scipy.stats import qmc
+from scipy.stats import qmc, spearmanr
 
 from tuner.models import fit_model
 from tuner.models.ar1 import AR1GP
@@ -164,3 +164,62 @@ def test_noise_variance_stays_in_its_configurable_box() -> None:
     ar1 = fit_model("ar1", X_lf, Y_lf, X_hf, Y_hf, seed=0)  # default box [1e-5, 2e-4]
     noise = ar1.likelihood.noise_covar.noise.detach().numpy()
     assert noise.shape == (2,) and np.all((noise >= 1e-5) & (noise <= 2e-4))
+
+
+# ------------------------------------------------------------------ few HF points (issue 12)
+
+
+def _lf_cost(X: np.ndarray) -> np.ndarray:
+    """A smooth 6-D cost with a ridge and a ripple, ~[0.1, 1]: the LF ("simulation") map."""
+    w = np.array([1.0, 0.5, 0.8, 0.3, 0.6, 0.4])
+    return 0.1 + ((X - 0.35) ** 2 * w).sum(-1) + 0.05 * np.sin(5.0 * X[:, 0] + 3.0 * X[:, 2])
+
+
+@pytest.mark.parametrize("scale", [0.6, 1.8])
+@pytest.mark.parametrize("n_hf", [1, 2, 3])
+def test_ar1_with_few_hf_points_keeps_the_lf_structure(scale: float, n_hf: int) -> None:
+    # HF = a·LF + a small bias: a handful of HF points must not flatten or flip the LF map.
+    X_lf = qmc.Sobol(6, scramble=True, seed=0).random(64)
+    bias = lambda X: 0.02 + 0.01 * X[:, 1]
+    X_test = np.random.default_rng(9).random((400, 6))
+    lf_spread = _lf_cost(X_test).std()
+    for rep in range(3):
+        X_hf = np.random.default_rng([rep, n_hf]).random((n_hf, 6))
+        Y_hf = scale * _lf_cost(X_hf) + bias(X_hf)
+        model = fit_model("ar1", X_lf, _lf_cost(X_lf), X_hf, Y_hf, seed=rep)
+        with torch.no_grad():
+            hf = model.posterior(torch.tensor(X_test))
+            lf = model.posterior(torch.tensor(X_test), fidelity=0.0)
+        rank = spearmanr(hf.mean.squeeze(-1).numpy(), lf.mean.squeeze(-1).numpy())[0]
+        sd = float(hf.variance.sqrt().median())
+        assert model.rho > 0, (rep, model.rho)
+        assert rank >= 0.7, (rep, rank)
+        # not collapsed: the typical HF uncertainty away from the HF points stays a sizeable
+        # fraction of how much the (scaled) cost varies (the issue saw σ ≈ 1e-5 of it)
+        assert sd >= 0.1 * scale * lf_spread, (rep, sd, scale * lf_spread)
+
+
+def _prior_types(model: torch.nn.Module) -> set[str]:
+    return {
+        type(p).__name__
+        for sub in model.modules()
+        if hasattr(sub, "named_priors")
+        for _, _, p, _, _ in sub.named_priors()
+    }
+
+
+@pytest.mark.parametrize("kind", ["sfgp", "ar1", "nargp"])
+def test_the_papers_settings_stay_selectable(kind: str) -> None:
+    rng = np.random.default_rng(0)
+    X_lf, X_hf = rng.random((16, 2)), rng.random((5, 2))
+    Y_lf, Y_hf = CURRIN.low(X_lf), CURRIN.high(X_hf)
+    paper = fit_model(kind, X_lf, Y_lf, X_hf, Y_hf, seed=0, prior="paper")
+    assert "GammaPrior" in _prior_types(paper) and "LogNormalPrior" not in _prior_types(paper)
+    auto = fit_model(kind, X_lf, Y_lf, X_hf, Y_hf, seed=0)
+    assert "GammaPrior" not in _prior_types(auto) or kind == "nargp"
+    if kind == "ar1":  # the default is the recursive fit, the paper's the joint one
+        assert hasattr(auto, "hf_fit") and not hasattr(paper, "hf_fit")
+    else:
+        assert "LogNormalPrior" in _prior_types(auto)
+    with pytest.raises(ValueError, match="unknown prior set"):
+        fit_model(kind, X_lf, Y_lf, X_hf, Y_hf, prior="weak")

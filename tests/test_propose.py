@@ -63,3 +63,26 @@ def test_propose_rejects_unusable_requests() -> None:
         propose_next(np.zeros((0, 2)), np.zeros(0), np.zeros((0, 2)), np.zeros(0))
     with pytest.raises(ValueError, match="columns"):
         propose_next(X_LF, Y_LF, np.array([[0.5, 0.5, 0.5]]), np.array([0.2]))
+
+
+def _lf_6d(X: np.ndarray) -> np.ndarray:
+    """Two basins in 6-D; the deeper one at 0.7 is the LF optimum."""
+    deep = ((X - 0.7) ** 2).sum(-1)
+    shallow = ((X - 0.2) ** 2).sum(-1)
+    return 0.3 - 0.2 * np.exp(-deep / 0.15) - 0.1 * np.exp(-shallow / 0.1)
+
+
+@pytest.mark.parametrize("prior", ["auto", "paper"])
+def test_first_proposal_without_hf_data_lies_in_the_lf_models_best_region(prior: str) -> None:
+    # The paper's first query: no HF data, so θ comes from the LF data alone.
+    X_lf = qmc.Sobol(6, scramble=True, seed=3).random(64)
+    p = propose_next(X_lf, _lf_6d(X_lf), np.zeros((0, 6)), np.zeros(0), seed=0, prior=prior)
+    X_rand = np.random.default_rng(0).random((4000, 6))
+    from tuner.models.sfgp import fit_sfgp
+
+    lf_model = fit_sfgp(X_lf, _lf_6d(X_lf), seed=0, prior=prior)
+    with torch.no_grad():
+        mean = lf_model.posterior(torch.tensor(X_rand)).mean.squeeze(-1).numpy()
+    assert p.mean <= np.quantile(mean, 0.01)  # in the LF model's best 1 %
+    assert _lf_6d(p.theta[None])[0] <= np.quantile(_lf_6d(X_rand), 0.01)  # and truly good
+    assert np.linalg.norm(p.theta - 0.7) < 0.35  # the deep basin (the shallow one is 1.2 away)

@@ -24,8 +24,8 @@ from tuner.acquisition import (
     posterior_mean_acquisition,
 )
 from tuner.models import MODEL_KINDS, fit_model
-from tuner.models._common import as_inputs, as_targets
-from tuner.models.sfgp import fit_sfgp
+from tuner.models._common import DEFAULT_PRIOR, as_inputs, as_targets, check_prior
+from tuner.models.sfgp import fit_sfgp, fit_sfgp_cached
 from tuner.proposal import Proposal
 
 __all__ = ["Proposal", "propose_next"]
@@ -40,11 +40,15 @@ def propose_next(
     kind: str = "ar1",
     acquisition: str = "logei",
     seed: int | None = None,
+    prior: str = DEFAULT_PRIOR,
 ) -> Proposal:
     """Fit ``kind`` on LF + HF data and return the acquisition's maximiser over [0,1]^d.
 
-    Deterministic for a given seed (``None`` acts as 0). Raises ValueError for unusable data.
+    ``prior``: the models' prior set ("auto", or "paper" for the paper's exact settings; see
+    ``tuner.models._common``). Deterministic for a given seed (``None`` acts as 0). Raises
+    ValueError for unusable data.
     """
+    check_prior(prior)
     if kind not in MODEL_KINDS:
         raise ValueError(f"unknown model kind {kind!r}; choose one of {', '.join(MODEL_KINDS)}")
     seed = 0 if seed is None else int(seed)
@@ -53,12 +57,12 @@ def propose_next(
     Yl = as_targets(Y_lf, "Y_lf", Xl.shape[0])
     Yh = as_targets(Y_hf, "Y_hf", Xh.shape[0])
     if Xh.shape[0] == 0:
-        return _propose_from_lf(Xl, Yl, kind, seed)
+        return _propose_from_lf(Xl, Yl, kind, seed, prior)
     if kind != "sfgp" and Xl.shape[0] == 0:
         raise ValueError(f"model {kind!r} needs the low-fidelity data set (it is empty)")
 
     t0 = time.perf_counter()
-    model = fit_model(kind, Xl, Yl, Xh, Yh, seed=seed)
+    model = fit_model(kind, Xl, Yl, Xh, Yh, seed=seed, prior=prior)
     t1 = time.perf_counter()
     acqf = improvement_acquisition(model, Yh, acquisition)
     theta, value = optimize_acquisition(acqf, Xh.shape[1], seed=seed)
@@ -68,11 +72,16 @@ def propose_next(
     return Proposal(theta, mean, std, value, rho, kind, t1 - t0, t2 - t1)
 
 
-def _propose_from_lf(Xl: torch.Tensor, Yl: torch.Tensor, kind: str, seed: int) -> Proposal:
+def _propose_from_lf(
+    Xl: torch.Tensor, Yl: torch.Tensor, kind: str, seed: int, prior: str
+) -> Proposal:
     if Xl.shape[0] == 0:
         raise ValueError("no data at all: a proposal needs the LF data set or some HF laps")
     t0 = time.perf_counter()
-    lf_model = fit_sfgp(Xl, Yl, seed=seed)
+    if prior == "paper":
+        lf_model = fit_sfgp(Xl, Yl, seed=seed, prior="paper")
+    else:  # the very LF GP that AR1 and NARGP build on (fitted once per process)
+        lf_model = fit_sfgp_cached(Xl, Yl, seed=0, prior=prior)
     t1 = time.perf_counter()
     theta, _ = optimize_acquisition(posterior_mean_acquisition(lf_model), Xl.shape[1], seed=seed)
     t2 = time.perf_counter()

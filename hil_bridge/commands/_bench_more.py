@@ -33,6 +33,8 @@ def register(bsub, common) -> None:
     reg.add_argument("--n-init", type=int_at_least(1), default=2, help="random initial HF points per trial")
     reg.add_argument("--n-hf", type=int_at_least(1), default=20, help="HF evaluations per trial")
     reg.add_argument("--seed", type=int, default=0)
+    reg.add_argument("--prior", choices=("auto", "paper"), default="auto",
+                     help="the models' prior set: auto (default) or the paper's exact settings")
     reg.add_argument("--replot", action="store_true",
                      help="only redraw the PNGs from an existing --out JSON")
     common(reg, "regret.json", run_regret)
@@ -125,15 +127,17 @@ def run_regret(args: argparse.Namespace) -> int:
               file=sys.stderr, flush=True)
         res = regret_study(hf, lf.theta, lf.cost, j_star, methods=todo, trials=args.trials,
                            n_init=args.n_init, n_hf=args.n_hf, seed=args.seed,
-                           progress=lambda msg: print("  " + msg, file=sys.stderr, flush=True))
+                           progress=lambda msg: print("  " + msg, file=sys.stderr, flush=True),
+                           prior=args.prior)
         if "sfgp" in methods:
             shared_sfgp = res["sfgp"] if shared_sfgp is None else shared_sfgp
             res["sfgp"] = shared_sfgp
         timing[s] = res.pop("_proposal_seconds_median")
         result[s] = res
     meta = {"j_star_nominal": j_star, "proposal_seconds_median": timing, "trials": args.trials, "n_init": args.n_init,
-            "n_hf": args.n_hf, "seed": args.seed, "summary": {s: summarise(r) for s, r in result.items()},
-            "command": "hil-tune bench regret" + (" --fig7" if args.fig7 else "")}
+            "n_hf": args.n_hf, "seed": args.seed, "prior": args.prior, "summary": {s: summarise(r) for s, r in result.items()},
+            "command": "hil-tune bench regret" + (" --fig7" if args.fig7 else "")
+            + (" --prior paper" if args.prior == "paper" else "")}
     pngs = plot_regret_pngs(result, Path(args.out))
     summary_path = Path(args.out).with_name(Path(args.out).stem + "_summary.json")
     summary_path.write_text(json.dumps(meta, indent=2) + "\n")

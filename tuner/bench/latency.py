@@ -90,9 +90,15 @@ def run_latency(
     n_lf: int = 80, n_hf: tuple[int, ...] = (5, 15, 30), repeats: int = 10, seed: int = 0
 ) -> dict[str, Any]:
     """Median / p95 proposal time per model and HF count, plus ratios to plain BoTorch."""
+    from tuner.bench import single_threaded
+
+    with single_threaded():
+        return _run_latency(n_lf, n_hf, repeats, seed)
+
+
+def _run_latency(n_lf: int, n_hf: tuple[int, ...], repeats: int, seed: int) -> dict[str, Any]:
     import torch
 
-    torch.set_num_threads(1)
     methods = {
         "sfgp": lambda data, s: _time_propose("sfgp", data, s),
         "ar1": lambda data, s: _time_propose("ar1", data, s),
@@ -128,6 +134,7 @@ def run_latency(
         "repeats": repeats,
         "seed": seed,
         "torch_threads": torch.get_num_threads(),
+        "blas_threads": 1,
         "results": results,
         "targets": {
             "hf_points": max(n_hf),

@@ -28,6 +28,7 @@ def bo_trial(
     X_init: np.ndarray,
     n_hf: int,
     seed: int,
+    prior: str = "auto",
 ) -> tuple[np.ndarray, np.ndarray, list[float]]:
     """One BO run: the initial HF points, then proposals until n_hf HF evaluations."""
     from tuner.propose import propose_next
@@ -37,7 +38,8 @@ def bo_trial(
     seconds: list[float] = []
     while len(Y) < n_hf:
         t0 = time.perf_counter()
-        p = propose_next(X_lf, Y_lf, X, Y, kind=kind, seed=seed * 1000 + len(Y))
+        p = propose_next(X_lf, Y_lf, X, Y, kind=kind, seed=seed * 1000 + len(Y),
+                         prior=prior)
         seconds.append(time.perf_counter() - t0)
         X = np.vstack([X, p.theta[None, :]])
         Y = np.append(Y, float(hf_cost(p.theta[None, :])[0]))
@@ -60,15 +62,25 @@ def regret_study(
     n_hf: int = 20,
     seed: int = 0,
     progress: Callable[[str], None] | None = None,
+    prior: str = "auto",
 ) -> dict[str, Any]:
     """{method: [[regret after 1..n_hf] per trial]} plus timing, for one LF data set."""
+    from tuner.bench import single_threaded
+
+    with single_threaded():
+        return _regret_study(hf_cost, X_lf, Y_lf, j_star, methods, trials, n_init, n_hf, seed,
+                             progress, prior)
+
+
+def _regret_study(hf_cost, X_lf, Y_lf, j_star, methods, trials, n_init, n_hf, seed, progress,
+                  prior) -> dict[str, Any]:
     d = X_lf.shape[1]
     out: dict[str, Any] = {m: [] for m in methods}
     timing: dict[str, list[float]] = {m: [] for m in methods}
     for t in range(trials):
         X_init = np.random.default_rng(seed + t).random((n_init, d))
         for m in methods:
-            _, Y, secs = bo_trial(m, hf_cost, X_lf, Y_lf, X_init, n_hf, seed + t)
+            _, Y, secs = bo_trial(m, hf_cost, X_lf, Y_lf, X_init, n_hf, seed + t, prior)
             out[m].append(simple_regret(Y, j_star))
             timing[m].extend(secs)
             if progress:

@@ -1,10 +1,19 @@
 """Pieces every GP model of the tuner shares: data checks, priors, kernels, a multi-restart fit.
 
 One place for the modelling conventions of Zhao et al. (Sec. IV): Matérn-5/2 kernels with ARD,
-a Gamma(3, 6) prior on lengthscales (shape 3, rate 6: mean 0.5, mode 1/3 on the [0,1] inputs),
 outputs standardised to zero mean / unit variance, and a Gaussian noise variance boxed into
 [1e-5, 2e-4]. The noise box applies on the STANDARDISED output scale (the scale the GP is fitted
 on), so it is a relative noise level: 2e-4 means a noise std of ~1.4 % of the output std.
+
+Two prior sets (``prior=`` of every fit function, and of ``fit_model``):
+
+- ``"auto"`` (default): the dimension-scaled lengthscale prior of Hvarfner et al. (2024), BoTorch's
+  own default, LogNormal(√2 + ½·ln d, √3) — its mode, 0.205·√d, grows with the dimension as the
+  typical distance between points does. Measured against Emukit on Currin (2-D), Park (4-D) and
+  Borehole (8-D) (bench/emukit_compare.py): the paper's Gamma(3, 6) is 2–14× worse on the 4-D and
+  8-D functions, because its mode of 1/3 forces a wiggly fit wherever the data do not contradict it.
+- ``"paper"``: Gamma(3, 6) on every lengthscale (shape 3, rate 6: mean 0.5, mode 1/3 on the [0,1]
+  inputs), as the paper states for its 6-D θ; with it AR1 is the paper's joint fit (see ar1.py).
 """
 
 from __future__ import annotations
@@ -19,11 +28,13 @@ from botorch.optim.fit import fit_gpytorch_mll_scipy
 from gpytorch.constraints import Interval
 from gpytorch.kernels import MaternKernel, ScaleKernel
 from gpytorch.mlls import ExactMarginalLogLikelihood
-from gpytorch.priors import GammaPrior
+from gpytorch.priors import GammaPrior, LogNormalPrior, Prior
 from torch import Tensor
 
 DTYPE = torch.float64
 LENGTHSCALE_PRIOR = (3.0, 6.0)  # Gamma(concentration, rate), as in the paper
+PRIOR_SETS = ("auto", "paper")
+DEFAULT_PRIOR = "auto"
 NOISE_BOUNDS = (1e-5, 2e-4)  # noise variance on the standardised output scale
 DEFAULT_MAXITER = 200
 SCREEN_MAXITER = 10  # iterations each restart gets before the best one is polished
@@ -71,18 +82,54 @@ def as_two_fidelities(X_lf, Y_lf, X_hf, Y_hf, model: str) -> tuple[Tensor, Tenso
     return Xl, as_targets(Y_lf, "Y_lf", Xl.shape[0]), Xh, as_targets(Y_hf, "Y_hf", Xh.shape[0])
 
 
+def check_prior(prior: str) -> str:
+    if prior not in PRIOR_SETS:
+        raise ValueError(f"unknown prior set {prior!r}; choose one of {', '.join(PRIOR_SETS)}")
+    return prior
+
+
+def dim_scaled_loc(d: int) -> float:
+    """Location of the dimension-scaled LogNormal lengthscale prior (Hvarfner et al. 2024)."""
+    return math.sqrt(2.0) + 0.5 * math.log(max(d, 1))
+
+
+DIM_SCALED_SCALE = math.sqrt(3.0)
+
+
+def lengthscale_prior_for(prior: str, d: int) -> Prior:
+    """The lengthscale prior of the set ``prior`` for a kernel over ``d`` inputs."""
+    if check_prior(prior) == "paper":
+        return GammaPrior(*LENGTHSCALE_PRIOR)
+    return LogNormalPrior(dim_scaled_loc(d), DIM_SCALED_SCALE)
+
+
+def prior_mode(p: Prior) -> float:
+    """Mode of a Gamma or LogNormal lengthscale prior (where fits start)."""
+    if isinstance(p, GammaPrior):
+        a, b = float(p.concentration), float(p.rate)
+        return max((a - 1.0) / b, 0.1)
+    if isinstance(p, LogNormalPrior):
+        loc, scale = float(p.loc), float(p.scale)
+        return math.exp(loc - scale**2)
+    raise TypeError(f"no mode for {type(p).__name__}")
+
+
 def matern_ard(
     d: int,
     *,
     active_dims: tuple[int, ...] | None = None,
-    lengthscale_prior: tuple[float, float] | None = LENGTHSCALE_PRIOR,
+    lengthscale_prior: tuple[float, float] | Prior | None = LENGTHSCALE_PRIOR,
+    ard: bool = True,
 ) -> MaternKernel:
-    """Matérn-5/2 with one lengthscale per input, initialised at the prior's mode."""
-    prior = GammaPrior(*lengthscale_prior) if lengthscale_prior else None
-    k = MaternKernel(nu=2.5, ard_num_dims=d, active_dims=active_dims, lengthscale_prior=prior)
-    if lengthscale_prior:
-        a, b = lengthscale_prior
-        k.lengthscale = max((a - 1.0) / b, 0.1)
+    """Matérn-5/2 with one lengthscale per input (one for all if not ``ard``), initialised at the
+    prior's mode. ``lengthscale_prior``: a gpytorch prior, a (shape, rate) Gamma pair, or None.
+    """
+    prior = GammaPrior(*lengthscale_prior) if isinstance(lengthscale_prior, tuple) else lengthscale_prior
+    k = MaternKernel(
+        nu=2.5, ard_num_dims=d if ard else None, active_dims=active_dims, lengthscale_prior=prior
+    )
+    if prior is not None:
+        k.lengthscale = prior_mode(prior)
     return k.to(DTYPE)
 
 
@@ -178,7 +225,16 @@ def sample_gamma(params: tuple[float, float], shape: torch.Size, gen: torch.Gene
 
 
 def sample_lengthscales(kernel: MaternKernel, gen: torch.Generator) -> None:
-    """New lengthscales for a restart, drawn from the kernel's Gamma prior."""
-    prior = kernel.lengthscale_prior
-    params = (prior.concentration.item(), prior.rate.item())
-    kernel.lengthscale = sample_gamma(params, kernel.lengthscale.shape, gen)
+    """New lengthscales for a restart, drawn from (around) the kernel's prior."""
+    kernel.lengthscale = sample_from_prior(kernel.lengthscale_prior, kernel.lengthscale.shape, gen)
+
+
+def sample_from_prior(prior: Prior, shape: torch.Size, gen: torch.Generator) -> Tensor:
+    """Restart lengthscales: Gamma draws as ``sample_gamma``; for the (very wide) LogNormal a
+    log-normal spread of 0.75 around its mode, clipped to [0.025, 5·mode] — starting points, not
+    prior draws (a draw of the √3-wide prior is often a lengthscale of 100)."""
+    if isinstance(prior, GammaPrior):
+        return sample_gamma((prior.concentration.item(), prior.rate.item()), shape, gen)
+    mode = prior_mode(prior)
+    z = torch.randn(*shape, generator=gen, dtype=DTYPE)
+    return (mode * torch.exp(0.75 * z)).clamp(0.025, 5.0 * mode)

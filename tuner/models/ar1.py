@@ -4,20 +4,32 @@
     k((x,i),(x',j)) = v_i·v_j·k_L(x,x') + [i = j = HF]·k_δ(x,x'),   v = (1, ρ)
 
 BoTorch has no AR1, so the kernel is written here over inputs with an appended fidelity column
-(0 = LF, 1 = HF). All hyperparameters (both kernels, ρ, per-fidelity means and noises) are
-trained jointly by the marginal likelihood, so LF and HF designs need not be nested.
+(0 = LF, 1 = HF); LF and HF designs need not be nested. The posterior is always the exact joint
+one; two ways of fitting the hyperparameters (``prior=``):
 
-Priors and scaling (choices documented because they decide whether the fit is sane):
-- k_L and k_δ: scaled Matérn-5/2 ARD. Gamma(3, 6) on the LF lengthscales as in the paper, and the
-  SAME Gamma(3, 6) on the δ lengthscales: the bias is a priori as smooth as the LF function, which
-  keeps δ from collapsing into white noise when HF data are few.
-- ρ: unconstrained real (may be negative), Normal(1, 1) prior — the fidelities are assumed
-  positively related but ρ = 2 or ρ = −0.5 remain well within reach of the data.
-- Outputs are standardised with ONE mean and ONE scale pooled over both fidelities. Per-fidelity
-  scaling would silently rescale ρ (and is what makes raw-output fits degenerate).
-- Mean: one constant per fidelity. The HF constant c_H equals ρ·c_L + E[δ]; fitting c_H freely is
-  the same model with E[δ] = c_H − ρ·c_L.
-- Noise: one variance per fidelity, each boxed into ``noise_bounds`` on the standardised scale.
+``"auto"`` (default) — the recursive scheme of Le Gratiet & Garnier (2014), which the paper cites:
+1. The LF GP alone on the LF data (an SFGP with the dimension-scaled lengthscale prior). In stage 2
+   the LF set is fixed, so this fit is memoised per process (``fit_sfgp_cached``).
+2. ρ, δ (variance, lengthscales) and the HF noise on the HF data given the LF posterior at the HF
+   points — y_H ~ N(ρ·μ_L + β, ρ²·Σ_L + k_δ + σ²) — with β (δ's mean) integrated out under a flat
+   prior (restricted likelihood). Matrices are n_HF × n_HF, so a handful of restarts is cheap.
+Outputs are standardised with the LF data's mean and scale, for both fidelities (one transform:
+ρ keeps its meaning in original units). Why each piece (measured, issue 12):
+- The joint fit with a free HF constant collapsed with 1–3 HF points: c_H absorbs the data, then
+  ρ → 0 and δ → 0 shrink the evidence's log-determinant (5 of 9 fits on the study1 LF set, ρ =
+  0.0004, σ ≈ 1e-5). With β integrated out one HF point carries no information on ρ or δ, so the
+  fit keeps their priors: ρ = 1 and the LF map's shape.
+- Priors (LF-standardised scale): ρ ~ N(1, 0.5²); δ's variance ~ Gamma(3, 6); δ's lengthscales the
+  dimension-scaled prior. On the study LF sets with 2–3 random nominal laps (often failures at the
+  same cost) this kept ρ ≥ 0.03 and σ ≥ 0.34 LF std in all 18 fits; with N(1, 1) and Gamma(2, 4)
+  2 of 18 flipped sign and 3 collapsed to σ ≈ 0.06.
+
+``"paper"`` — the paper's settings: all hyperparameters (both kernels, ρ, per-fidelity constant
+means and noises) trained jointly by the marginal likelihood, Gamma(3, 6) on the LF and δ
+lengthscales, ρ ~ N(1, 1), outputs standardised with ONE mean and scale pooled over both
+fidelities (per-fidelity scaling would silently rescale ρ), a multi-start L-BFGS-B.
+
+Noise: one variance per fidelity, each boxed into ``noise_bounds`` on the standardised scale.
 
 ``posterior(X)`` takes X [..., q, d] WITHOUT the fidelity column and returns the HF posterior in
 original units; pass ``fidelity=0`` for the LF one.
@@ -38,22 +50,39 @@ from gpytorch.kernels import Kernel
 from gpytorch.likelihoods import _GaussianLikelihoodBase
 from gpytorch.likelihoods.noise_models import Noise
 from gpytorch.means import Mean
-from gpytorch.priors import GammaPrior, NormalPrior
+from gpytorch.priors import GammaPrior, LogNormalPrior, NormalPrior, Prior
 from linear_operator.operators import DiagLinearOperator
 from torch import Tensor
 
 from tuner.models._common import (
     DEFAULT_MAXITER,
+    DEFAULT_PRIOR,
+    DIM_SCALED_SCALE,
     DTYPE,
+    FTOL,
     LENGTHSCALE_PRIOR,
     NOISE_BOUNDS,
     as_two_fidelities,
+    check_prior,
+    dim_scaled_loc,
     fit_with_restarts,
     noise_interval,
+    prior_mode,
     sample_gamma,
 )
+from tuner.models.sfgp import fit_sfgp_cached
 
 RHO_PRIOR = (1.0, 1.0)  # Normal(mean, std)
+# Recursive fit, HF stage (on the LF data's standardised scale):
+# The fidelities are a priori alike (ρ near 1): ρ = 0 costs 2 nats, a sign flip 4.5 — a pair of
+# HF points that happen to cost the same can no longer switch the LF map off (N(1, 1) let them).
+HF_RHO_PRIOR = (1.0, 0.5)  # Normal(mean, std)
+# δ's variance, Gamma(3, 6): mode 1/3, zero density at 0 — three failed laps at the same cost pull
+# it down to ~0.1, not to 1e-5 (Gamma(2, 20) let them collapse the posterior: measured).
+DELTA_VARIANCE_PRIOR = (3.0, 6.0)
+DELTA_LOC_SHIFT = 0.0  # δ's lengthscale prior: the dimension-scaled one, shifted by this (log)
+HF_RANDOM_STARTS = 2
+JITTER = 1e-8
 
 
 class AR1Kernel(Kernel):
@@ -66,22 +95,29 @@ class AR1Kernel(Kernel):
 
     has_lengthscale = False
 
-    def __init__(self, d: int, rho_prior: tuple[float, float] = RHO_PRIOR) -> None:
+    def __init__(
+        self,
+        d: int,
+        rho_prior: tuple[float, float] | None = RHO_PRIOR,
+        lengthscale_prior: tuple[float, float] | None = LENGTHSCALE_PRIOR,
+    ) -> None:
         super().__init__()
         a, b = LENGTHSCALE_PRIOR
         zeros = torch.zeros(2, d, dtype=DTYPE)
         self.register_parameter("raw_lengthscales", torch.nn.Parameter(zeros))
         self.register_constraint("raw_lengthscales", Positive())
-        self.register_prior(
-            "lengthscale_prior",
-            GammaPrior(a, b),
-            lambda m: m.lengthscales,
-            lambda m, v: m._set("lengthscales", v),
-        )
+        if lengthscale_prior is not None:  # the joint ("paper") fit's priors
+            self.register_prior(
+                "lengthscale_prior",
+                GammaPrior(*lengthscale_prior),
+                lambda m: m.lengthscales,
+                lambda m, v: m._set("lengthscales", v),
+            )
         self.register_parameter("raw_outputscales", torch.nn.Parameter(zeros[:, 0].clone()))
         self.register_constraint("raw_outputscales", Positive())
         self.register_parameter("rho", torch.nn.Parameter(torch.tensor(1.0, dtype=DTYPE)))
-        self.register_prior("rho_prior", NormalPrior(*rho_prior), lambda m: m.rho)
+        if rho_prior is not None:
+            self.register_prior("rho_prior", NormalPrior(*rho_prior), lambda m: m.rho)
         self.lengthscales = torch.full((2, d), (a - 1.0) / b, dtype=DTYPE)  # prior mode
         self.outputscales = torch.tensor([1.0, 0.1], dtype=DTYPE)
 
@@ -180,18 +216,24 @@ class AR1GP(SingleTaskGP):
         Y_hf: Tensor,
         *,
         noise_bounds: tuple[float, float] = NOISE_BOUNDS,
+        standardize: tuple[float, float] | None = None,
+        lengthscale_prior: tuple[float, float] | None = LENGTHSCALE_PRIOR,
+        rho_prior: tuple[float, float] | None = RHO_PRIOR,
     ) -> None:
         d = X_lf.shape[-1] if X_lf.shape[0] else X_hf.shape[-1]
         X = torch.cat([_with_fidelity(X_lf, 0.0), _with_fidelity(X_hf, 1.0)], dim=0)
         Y = torch.cat([Y_lf, Y_hf], dim=0)
         likelihood = _GaussianLikelihoodBase(noise_covar=FidelityNoise(noise_bounds))
+        # ONE mean/scale for both fidelities (per-fidelity scaling would rescale ρ): pooled over
+        # both by default, or the given (centre, scale) — the recursive fit uses the LF data's.
+        transform = Standardize(m=1) if standardize is None else FixedStandardize(*standardize)
         super().__init__(
             X,
             Y,
             likelihood=likelihood,
-            covar_module=AR1Kernel(d),
+            covar_module=AR1Kernel(d, rho_prior=rho_prior, lengthscale_prior=lengthscale_prior),
             mean_module=FidelityConstantMean(),
-            outcome_transform=Standardize(m=1),  # pooled over both fidelities: ONE mean/scale
+            outcome_transform=transform,
         )
         self.d = d
 
@@ -220,6 +262,27 @@ class AR1GP(SingleTaskGP):
         )
 
 
+class FixedStandardize(Standardize):
+    """``Standardize`` with a given centre and scale that training data do not overwrite."""
+
+    def __init__(self, centre: float, scale: float) -> None:
+        super().__init__(m=1)
+        self.means = torch.full((1, 1), float(centre), dtype=DTYPE)
+        self.stdvs = torch.full((1, 1), float(scale), dtype=DTYPE)
+        self._stdvs_sq = self.stdvs.pow(2)
+        self._is_trained = torch.tensor(True)
+
+    def forward(
+        self, Y: Tensor, Yvar: Tensor | None = None, X: Tensor | None = None
+    ) -> tuple[Tensor, Tensor | None]:
+        return (Y - self.means) / self.stdvs, None if Yvar is None else Yvar / self._stdvs_sq
+
+    def subset_output(self, idcs: list[int]) -> FixedStandardize:
+        if list(idcs) != [0]:
+            raise RuntimeError("FixedStandardize has one output")
+        return self
+
+
 def _with_fidelity(X: Tensor, fidelity: float) -> Tensor:
     return torch.cat([X, torch.full_like(X[..., :1], fidelity)], dim=-1)
 
@@ -242,11 +305,192 @@ def fit_ar1(
     restarts: int = 2,
     noise_bounds: tuple[float, float] = NOISE_BOUNDS,
     maxiter: int = DEFAULT_MAXITER,
+    prior: str = DEFAULT_PRIOR,
 ) -> AR1GP:
-    """Fit AR1 jointly on both fidelities; best marginal likelihood over ``restarts`` starts."""
+    """Fit AR1 on both fidelities.
+
+    ``prior="auto"`` (default): the recursive fit (module docstring); ``prior="paper"``: the
+    paper's joint evidence maximisation with Gamma(3, 6) priors, best of ``restarts`` starts.
+    """
     Xl, Yl, Xh, Yh = as_two_fidelities(X_lf, Y_lf, X_hf, Y_hf, "AR1")
-    model = AR1GP(Xl, Yl, Xh, Yh, noise_bounds=noise_bounds)
-    fit_with_restarts(
-        model, lambda g: _perturb(model, g), restarts=restarts, seed=seed, maxiter=maxiter
+    if check_prior(prior) == "paper":
+        model = AR1GP(Xl, Yl, Xh, Yh, noise_bounds=noise_bounds)
+        fit_with_restarts(
+            model, lambda g: _perturb(model, g), restarts=restarts, seed=seed, maxiter=maxiter
+        )
+        return model
+    return _fit_recursive(Xl, Yl, Xh, Yh, seed=seed, noise_bounds=noise_bounds, maxiter=maxiter)
+
+
+# --- the recursive fit (prior="auto") ------------------------------------------------------------
+
+
+def _fit_recursive(
+    Xl: Tensor,
+    Yl: Tensor,
+    Xh: Tensor,
+    Yh: Tensor,
+    *,
+    seed: int | None,
+    noise_bounds: tuple[float, float],
+    maxiter: int,
+) -> AR1GP:
+    d = Xl.shape[-1]
+    lf = fit_sfgp_cached(Xl, Yl, seed=0, noise_bounds=noise_bounds, prior="auto")
+    centre, scale = float(lf.outcome_transform.means), float(lf.outcome_transform.stdvs)
+    with torch.no_grad():
+        post = lf.posterior(Xh)
+        mu = (post.mean.squeeze(-1) - centre) / scale  # LF posterior at the HF points, LF units
+        cov = post.distribution.covariance_matrix / scale**2
+    y = (Yh.squeeze(-1) - centre) / scale
+    hf = _fit_hf_stage(Xh, y, mu, cov, d, seed=seed, noise_bounds=noise_bounds, maxiter=maxiter)
+
+    model = AR1GP(
+        Xl,
+        Yl,
+        Xh,
+        Yh,
+        noise_bounds=noise_bounds,
+        standardize=(centre, scale),
+        lengthscale_prior=None,
+        rho_prior=None,
     )
+    k = model.covar_module
+    base = lf.covar_module.base_kernel
+    k.lengthscales = torch.stack([base.lengthscale.detach().reshape(d), hf["lengthscale"]])
+    k.outputscales = torch.stack([lf.covar_module.outputscale.detach().reshape(()), hf["outputscale"]])
+    k.rho.data.fill_(hf["rho"])
+    model.likelihood.noise_covar.noise = torch.stack(
+        [lf.likelihood.noise.detach().reshape(()), hf["noise"]]
+    )
+    c_lf = float(lf.mean_module.constant.detach())
+    model.mean_module.constants.data = torch.tensor([c_lf, hf["rho"] * c_lf + hf["beta"]], dtype=DTYPE)
+    model.hf_fit = hf  # what the HF stage found (ρ, δ scale, β, restricted likelihood)
+    model.eval()
     return model
+
+
+def _fit_hf_stage(
+    Xh: Tensor,
+    y: Tensor,
+    mu: Tensor,
+    cov: Tensor,
+    d: int,
+    *,
+    seed: int | None,
+    noise_bounds: tuple[float, float],
+    maxiter: int,
+) -> dict[str, Any]:
+    """MAP of (ρ, δ's variance and lengthscales, HF noise) on the HF data given the LF posterior.
+
+    y ~ N(ρ·μ + β·1, ρ²·Σ + s²·K_δ + σ²·I) with μ, Σ the LF posterior at the HF points; β has a
+    flat prior and is integrated out (restricted likelihood), so one HF point carries no
+    information about ρ or s² and cannot drive them to 0. Cheap: matrices are n_HF × n_HF.
+    """
+    n = y.shape[0]
+    ls_prior = LogNormalPrior(dim_scaled_loc(d) + DELTA_LOC_SHIFT, DIM_SCALED_SCALE)
+    var_prior = GammaPrior(*DELTA_VARIANCE_PRIOR)
+    rho_prior = NormalPrior(*HF_RHO_PRIOR)
+    lo, hi = noise_bounds
+    r2 = _sq_dists(Xh)  # [d, n, n]
+    ones = torch.ones(n, dtype=DTYPE)
+    eye = torch.eye(n, dtype=DTYPE)
+
+    def unpack(p: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        rho, log_s2, log_ls, u = p[0], p[1], p[2 : 2 + d], p[2 + d]
+        return rho, log_s2.exp(), log_ls.exp(), lo + (hi - lo) * torch.sigmoid(u)
+
+    def objective(p: Tensor) -> tuple[Tensor, Tensor]:
+        rho, s2, ls, noise = unpack(p)
+        V = rho**2 * cov + s2 * _matern52(r2, ls) + (noise + JITTER) * eye
+        L = torch.linalg.cholesky(V)
+        a = y - rho * mu
+        Vi_a = torch.cholesky_solve(a.unsqueeze(-1), L).squeeze(-1)
+        Vi_1 = torch.cholesky_solve(ones.unsqueeze(-1), L).squeeze(-1)
+        s11 = ones @ Vi_1
+        beta = (ones @ Vi_a) / s11
+        quad = a @ Vi_a - beta**2 * s11  # (a − β1)ᵀ V⁻¹ (a − β1)
+        nll = 0.5 * (quad + 2.0 * torch.log(torch.diagonal(L)).sum() + torch.log(s11))
+        nlp = -(rho_prior.log_prob(rho) + var_prior.log_prob(s2) + ls_prior.log_prob(ls).sum())
+        return nll + nlp, beta
+
+    starts = _hf_starts(y, mu, d, ls_prior, var_prior, seed)
+    best: tuple[float, np.ndarray] | None = None
+    for p0 in starts:
+        res = _minimise(objective, p0, maxiter)
+        if res is not None and (best is None or res[0] < best[0]):
+            best = res
+    if best is None:
+        raise RuntimeError("AR1's HF-stage fit failed from every start (degenerate data?)")
+    p = torch.as_tensor(best[1], dtype=DTYPE)
+    with torch.no_grad():
+        _, beta = objective(p)
+        rho, s2, ls, noise = unpack(p)
+    return {
+        "rho": float(rho),
+        "outputscale": s2.detach(),
+        "lengthscale": ls.detach(),
+        "noise": noise.detach(),
+        "beta": float(beta),
+        "neg_log_posterior": best[0],
+    }
+
+
+def _hf_starts(
+    y: Tensor, mu: Tensor, d: int, ls_prior: Prior, var_prior: GammaPrior, seed: int | None
+) -> list[np.ndarray]:
+    """Prior modes with ρ = 1; with ≥ 3 HF points also ρ from regressing y on μ_L; then random."""
+    mode_ls = math.log(prior_mode(ls_prior))
+    a, b = float(var_prior.concentration), float(var_prior.rate)
+    mode_s2 = math.log(max((a - 1.0) / b, 1e-3))
+    base = np.concatenate([[1.0, mode_s2], np.full(d, mode_ls), [0.0]])
+    starts = [base]
+    n = y.shape[0]
+    if n >= 3 and float(mu.std()) > 0:
+        slope = float(((mu - mu.mean()) * (y - y.mean())).sum() / ((mu - mu.mean()) ** 2).sum())
+        resid = y - y.mean() - slope * (mu - mu.mean())
+        s = base.copy()
+        s[0] = slope
+        s[1] = math.log(max(float(resid.var()), 1e-3))
+        starts.append(s)
+    rng = np.random.default_rng(0 if seed is None else int(seed))
+    for _ in range(HF_RANDOM_STARTS if n >= 2 else 0):
+        s = base.copy()
+        s[0] = 1.0 + 0.5 * rng.standard_normal()
+        s[1] = mode_s2 + rng.standard_normal()
+        s[2 : 2 + d] = mode_ls + 0.75 * rng.standard_normal(d)
+        starts.append(s)
+    return starts
+
+
+def _minimise(objective, p0: np.ndarray, maxiter: int) -> tuple[float, np.ndarray] | None:
+    from scipy.optimize import minimize
+
+    def f(p: np.ndarray) -> tuple[float, np.ndarray]:
+        t = torch.tensor(p, dtype=DTYPE, requires_grad=True)
+        try:
+            value, _ = objective(t)
+        except (RuntimeError, ValueError):  # not PD at an extreme point: reject the step
+            return 1e10, np.zeros_like(p)
+        (grad,) = torch.autograd.grad(value, t)
+        return value.item(), grad.detach().numpy().copy()
+
+    bounds = [(-10.0, 10.0), (-12.0, 6.0)] + [(-4.0, 5.0)] * (len(p0) - 3) + [(-12.0, 12.0)]
+    try:
+        res = minimize(f, p0, jac=True, method="L-BFGS-B", bounds=bounds,
+                       options={"maxiter": maxiter, "ftol": FTOL})
+    except (RuntimeError, ValueError):
+        return None
+    return (float(res.fun), res.x) if np.isfinite(res.fun) and res.fun < 1e9 else None
+
+
+def _sq_dists(X: Tensor) -> Tensor:
+    """Per-dimension squared differences [d, n, n]."""
+    diff = X.unsqueeze(-2) - X.unsqueeze(-3)  # [n, n, d]
+    return diff.pow(2).permute(2, 0, 1)
+
+
+def _matern52(r2: Tensor, ls: Tensor) -> Tensor:
+    r = (r2 / ls.pow(2).view(-1, 1, 1)).sum(0).clamp_min(1e-30).sqrt()
+    s5r = math.sqrt(5.0) * r
+    return (1.0 + s5r + s5r.pow(2) / 3.0) * torch.exp(-s5r)

@@ -29,26 +29,37 @@ from botorch.posteriors import GPyTorchPosterior
 from botorch.sampling.qmc import NormalQMCEngine
 from gpytorch.distributions import MultivariateNormal
 from gpytorch.likelihoods import GaussianLikelihood
+from gpytorch.priors import LogNormalPrior
 from linear_operator.operators import DiagLinearOperator
 from torch import Tensor
 
 from tuner.models._common import (
     DEFAULT_MAXITER,
+    DEFAULT_PRIOR,
+    DIM_SCALED_SCALE,
     DTYPE,
+    LENGTHSCALE_PRIOR,
     NOISE_BOUNDS,
     as_two_fidelities,
+    check_prior,
+    dim_scaled_loc,
     fit_with_restarts,
     matern_ard,
     noise_interval,
     sample_lengthscales,
     scaled,
 )
-from tuner.models.sfgp import fit_sfgp
+from tuner.models.sfgp import fit_sfgp, fit_sfgp_cached
 
 DEFAULT_N_MC = 32  # 1-D scrambled-Sobol normal draws: ample for two moments
 # k_ρ(x) scales how the HF depends on the LF value; it should vary slowly in x or the LF
 # information cannot carry beyond the few HF points. Gamma(3, 2): mean 1.5, mode 1.
-RHO_LENGTHSCALE_PRIOR = (3.0, 2.0)
+RHO_LENGTHSCALE_PRIOR = (3.0, 2.0)  # prior="paper"
+# prior="auto": log-shifts of the dimension-scaled prior for k_ρ (slower than δ) and for k_f
+# (modes e² ≈ 7.4× and e ≈ 2.7× the dimension-scaled one: z(f) near linear, k_ρ slower than δ)
+RHO_LOC_SHIFT = 2.0
+F_LOC_SHIFT = 1.0
+ARD_MIN_POINTS_PER_DIM = 3  # the HF GP's x-kernels get one lengthscale per input from 3·d points
 
 
 class NARGP(Model):
@@ -102,14 +113,27 @@ class NARGP(Model):
 
 
 def build_hf_gp(
-    X_aug: Tensor, Y: Tensor, *, noise_bounds: tuple[float, float] = NOISE_BOUNDS
+    X_aug: Tensor,
+    Y: Tensor,
+    *,
+    noise_bounds: tuple[float, float] = NOISE_BOUNDS,
+    prior: str = DEFAULT_PRIOR,
 ) -> SingleTaskGP:
     """HF GP on [x, f̃] with k_ρ(x)·k_f(f̃) + k_δ(x); unfitted."""
     d = X_aug.shape[-1] - 1
     x_dims = tuple(range(d))
-    k_rho = matern_ard(d, active_dims=x_dims, lengthscale_prior=RHO_LENGTHSCALE_PRIOR)
-    k_rho_f = scaled(k_rho * matern_ard(1, active_dims=(d,)))
-    k_delta = scaled(matern_ard(d, active_dims=x_dims), 0.1)
+    if check_prior(prior) == "paper":
+        rho_ls, f_ls, delta_ls = RHO_LENGTHSCALE_PRIOR, LENGTHSCALE_PRIOR, LENGTHSCALE_PRIOR
+    else:
+        rho_ls = LogNormalPrior(dim_scaled_loc(d) + RHO_LOC_SHIFT, DIM_SCALED_SCALE)
+        f_ls = LogNormalPrior(dim_scaled_loc(1) + F_LOC_SHIFT, DIM_SCALED_SCALE)
+        delta_ls = LogNormalPrior(dim_scaled_loc(d), DIM_SCALED_SCALE)
+    # prior="auto": one lengthscale per kernel over x (not one per input) until the HF data can
+    # identify d of them
+    ard = prior == "paper" or X_aug.shape[0] >= ARD_MIN_POINTS_PER_DIM * d
+    k_rho = matern_ard(d, active_dims=x_dims, lengthscale_prior=rho_ls, ard=ard)
+    k_rho_f = scaled(k_rho * matern_ard(1, active_dims=(d,), lengthscale_prior=f_ls))
+    k_delta = scaled(matern_ard(d, active_dims=x_dims, lengthscale_prior=delta_ls, ard=ard), 0.1)
     likelihood = GaussianLikelihood(noise_constraint=noise_interval(noise_bounds)).to(X_aug)
     return SingleTaskGP(
         X_aug,
@@ -137,15 +161,22 @@ def fit_nargp(
     n_mc: int = DEFAULT_N_MC,
     noise_bounds: tuple[float, float] = NOISE_BOUNDS,
     maxiter: int = DEFAULT_MAXITER,
+    prior: str = DEFAULT_PRIOR,
 ) -> NARGP:
     """Fit LF GP, then the HF GP on [x, μ_L(x)]; ``n_mc`` fixed draws for prediction."""
     Xl, Yl, Xh, Yh = as_two_fidelities(X_lf, Y_lf, X_hf, Y_hf, "NARGP")
-    lf = fit_sfgp(Xl, Yl, seed=seed, restarts=restarts, noise_bounds=noise_bounds, maxiter=maxiter)
+    if check_prior(prior) == "paper":
+        lf = fit_sfgp(Xl, Yl, seed=seed, restarts=restarts, noise_bounds=noise_bounds,
+                      maxiter=maxiter, prior="paper")
+    else:  # the LF set is fixed in stage 2: one LF fit per process (seed-independent)
+        lf = fit_sfgp_cached(Xl, Yl, seed=0, restarts=restarts, noise_bounds=noise_bounds,
+                             maxiter=maxiter, prior=prior)
     f_lo = float(Yl.min())
     f_span = float(Yl.max() - Yl.min()) or 1.0
     with torch.no_grad():
         f_hf = lf.posterior(Xh).mean
-    hf = build_hf_gp(torch.cat([Xh, (f_hf - f_lo) / f_span], -1), Yh, noise_bounds=noise_bounds)
+    X_aug = torch.cat([Xh, (f_hf - f_lo) / f_span], -1)
+    hf = build_hf_gp(X_aug, Yh, noise_bounds=noise_bounds, prior=prior)
     fit_with_restarts(hf, lambda g: _perturb(hf, g), restarts=restarts, seed=seed, maxiter=maxiter)
     z = NormalQMCEngine(d=1, seed=0 if seed is None else int(seed)).draw(n_mc).squeeze(-1)
     model = NARGP(lf, hf, f_lo, f_span, z)

@@ -1,0 +1,181 @@
+"""Compare the tuner's GP models with Emukit's on Currin, Park and Borehole (issue 12).
+
+For each function and each of 5 random designs (LF and HF drawn independently, uniform on
+[0,1]^d, not nested) the script fits
+
+- Emukit's AR1 (``GPyLinearMultiFidelityModel`` + ``LinearMultiFidelityKernel``, Matérn-5/2 ARD),
+  Emukit's NARGP (``NonLinearMultiFidelityModel`` with ``make_non_linear_kernels(Matern52)``, its
+  default isotropic kernels) and a GPy HF-only GP (Matérn-5/2 ARD), each with 5 optimisation
+  restarts as in Emukit's multi-fidelity examples. The examples fix the noise at 0; here it is
+  fixed at 1e-5 × the variance of each fidelity's data (the tuner's own noise floor), because
+  with exactly 0 Emukit's AR1 is numerically broken on Borehole (RMSE 1e3–6e4 on 2 of 5 designs);
+- the tuner's ``fit_model("ar1" | "nargp" | "sfgp", ...)`` with its defaults (or ``--opts``),
+
+and reports the RMSE of each HF posterior mean on 1000 uniform test points and the ratio
+tuner / Emukit on the same design (SFGP against the GPy HF-only GP). Medians over designs decide.
+
+Emukit is not a dependency of the project. Run with a separate environment that has it::
+
+    python3 -m venv /work/emukit-venv && /work/emukit-venv/bin/pip install "emukit[gpy]"
+    PYTHONPATH=/work/wt12 /work/emukit-venv/bin/python bench/emukit_compare.py
+
+torch/BoTorch are taken from the project's environment (``--site``, default the main venv's
+site-packages, appended AFTER Emukit's own packages). Emukit's numbers are cached in
+``--emukit-cache`` (they do not change when the tuner does); ``--tuner-only`` runs without Emukit
+from that cache, so the project's own venv can re-measure variants quickly.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+CASES = {"currin": (12, 5), "park": (30, 5), "borehole": (60, 5)}
+N_DESIGNS, N_TEST = 5, 1000
+NOISE = 1e-5  # Emukit's fixed noise variance, relative to each fidelity's data variance
+MODELS = ("ar1", "nargp", "sfgp")
+HERE = Path(__file__).resolve().parent
+DEFAULT_SITE = "/work/main/.venv/lib/python3.11/site-packages"
+
+
+def design(fn, n_lf: int, n_hf: int, seed: int):
+    rng = np.random.default_rng([seed, fn.d, n_lf])
+    return rng.random((n_lf, fn.d)), rng.random((n_hf, fn.d))
+
+
+def test_points(d: int) -> np.ndarray:
+    return np.random.default_rng([1000, d]).random((N_TEST, d))
+
+
+def rmse(pred: np.ndarray, y: np.ndarray) -> float:
+    return float(np.sqrt(np.mean((np.ravel(pred) - np.ravel(y)) ** 2)))
+
+
+def emukit_rmse(fn, X_lf, X_hf, X_test) -> dict[str, float]:
+    import GPy
+    from emukit.model_wrappers.gpy_model_wrappers import GPyMultiOutputWrapper
+    from emukit.multi_fidelity.convert_lists_to_array import (
+        convert_x_list_to_array,
+        convert_xy_lists_to_arrays,
+    )
+    from emukit.multi_fidelity.kernels import LinearMultiFidelityKernel
+    from emukit.multi_fidelity.models import GPyLinearMultiFidelityModel
+    from emukit.multi_fidelity.models.non_linear_multi_fidelity_model import (
+        NonLinearMultiFidelityModel,
+        make_non_linear_kernels,
+    )
+
+    d = fn.d
+    Y_lf, Y_hf, y_test = fn.low(X_lf)[:, None], fn.high(X_hf)[:, None], fn.high(X_test)
+    X, Y = convert_xy_lists_to_arrays([X_lf, X_hf], [Y_lf, Y_hf])
+    X_test_hf = convert_x_list_to_array([X_test, X_test])[len(X_test):]
+    out = {}
+
+    kernel = LinearMultiFidelityKernel([GPy.kern.Matern52(d, ARD=True), GPy.kern.Matern52(d, ARD=True)])
+    ar1 = GPyLinearMultiFidelityModel(X, Y, kernel, n_fidelities=2)
+    ar1.mixed_noise.Gaussian_noise.fix(NOISE * float(Y_lf.var()))
+    ar1.mixed_noise.Gaussian_noise_1.fix(NOISE * float(Y_hf.var()))
+    wrapped = GPyMultiOutputWrapper(ar1, 2, n_optimization_restarts=5, verbose_optimization=False)
+    wrapped.optimize()
+    out["ar1"] = rmse(wrapped.predict(X_test_hf)[0], y_test)
+
+    kernels = make_non_linear_kernels(GPy.kern.Matern52, 2, d)
+    nargp = NonLinearMultiFidelityModel(X, Y, n_fidelities=2, kernels=kernels, verbose=False,
+                                        optimization_restarts=5)
+    for m, y in zip(nargp.models, (Y_lf, Y_hf)):
+        m.Gaussian_noise.variance.fix(NOISE * float(y.var()))
+    nargp.optimize()
+    out["nargp"] = rmse(nargp.predict(X_test_hf)[0], y_test)
+
+    gp = GPy.models.GPRegression(X_hf, Y_hf, GPy.kern.Matern52(d, ARD=True))
+    gp.Gaussian_noise.variance.fix(NOISE * float(Y_hf.var()))
+    gp.optimize_restarts(5, verbose=False, robust=True)  # a failed restart (not PD) is skipped
+    out["sfgp"] = rmse(gp.predict(X_test)[0], y_test)
+    return out
+
+
+def tuner_rmse(fn, X_lf, X_hf, X_test, opts: dict) -> dict[str, float]:
+    import torch
+
+    from tuner.models import fit_model
+
+    y_test = fn.high(X_test)
+    out = {}
+    for kind in MODELS:
+        model = fit_model(kind, X_lf, fn.low(X_lf), X_hf, fn.high(X_hf), seed=0, **opts)
+        with torch.no_grad():
+            out[kind] = rmse(model.posterior(torch.tensor(X_test)).mean.numpy(), y_test)
+    return out
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--site", default=DEFAULT_SITE, help="site-packages with torch/BoTorch")
+    ap.add_argument("--emukit-cache", default=str(HERE / "results" / "emukit_rmse.json"))
+    ap.add_argument("--tuner-only", action="store_true", help="Emukit's RMSEs from the cache")
+    ap.add_argument("--emukit-only", action="store_true", help="only fill the Emukit cache")
+    ap.add_argument("--opts", default="{}", help="JSON dict of fit_model options, e.g. '{\"prior\": \"paper\"}'")
+    ap.add_argument("--cases", default=",".join(CASES), help="comma-separated functions")
+    ap.add_argument("--out", default=str(HERE / "results" / "emukit_compare.json"))
+    args = ap.parse_args()
+    if args.site not in sys.path:
+        sys.path.append(args.site)  # after the running environment's own packages
+    import torch
+
+    torch.set_num_threads(1)
+    warnings.filterwarnings("ignore")
+    from tuner.testfunctions import TEST_FUNCTIONS
+
+    opts = json.loads(args.opts)
+    cache_path = Path(args.emukit_cache)
+    cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
+    rows: dict = {}
+    for name in args.cases.split(","):
+        (n_lf, n_hf), fn = CASES[name], TEST_FUNCTIONS[name]
+        X_test = test_points(fn.d)
+        per_design = []
+        for s in range(N_DESIGNS):
+            X_lf, X_hf = design(fn, n_lf, n_hf, s)
+            key = f"{name}/{s}"
+            if key not in cache:
+                if args.tuner_only:
+                    raise SystemExit(f"no cached Emukit result for {key}: run without --tuner-only")
+                cache[key] = emukit_rmse(fn, X_lf, X_hf, X_test)
+                cache_path.write_text(json.dumps(cache, indent=1) + "\n")
+            if args.emukit_only:
+                continue
+            t0 = time.perf_counter()
+            ours = tuner_rmse(fn, X_lf, X_hf, X_test, opts)
+            per_design.append({"design": s, "emukit": cache[key], "tuner": ours,
+                               "ratio": {m: ours[m] / cache[key][m] for m in MODELS},
+                               "tuner_seconds": time.perf_counter() - t0})
+        if args.emukit_only:
+            continue
+        med = {m: statistics.median(r["ratio"][m] for r in per_design) for m in MODELS}
+        rows[name] = {"n_lf": n_lf, "n_hf": n_hf, "median_ratio": med, "designs": per_design}
+        print(f"{name:9s} " + "  ".join(f"{m} {med[m]:.3f}" for m in MODELS), flush=True)
+    if args.emukit_only:
+        return 0
+    result = {
+        "what": "RMSE of the HF posterior mean on 1000 uniform test points; ratio tuner / Emukit "
+                "on the same design (sfgp vs a GPy HF-only GP), median over 5 random designs",
+        "tuner_opts": opts,
+        "command": "PYTHONPATH=/work/wt12 /work/emukit-venv/bin/python bench/emukit_compare.py",
+        "median_ratio": {n: r["median_ratio"] for n, r in rows.items()},
+        "goal": "every median ratio <= 1.0",
+        "met": all(v <= 1.0 for r in rows.values() for v in r["median_ratio"].values()),
+        "cases": rows,
+    }
+    Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
