@@ -6,6 +6,13 @@ run functions so that ``hil-tune --help`` and the CAN commands stay fast.
 
 from __future__ import annotations
 
+import os
+
+# OpenBLAS's worker threads spin on a shared host: each tiny scipy L-BFGS-B step of a GP fit took
+# ~4-9 ms instead of ~0.1 ms (AR1's fit 1.8 s -> 0.9 s under load, measured). Limiting the pool at
+# run time (threadpoolctl) does not stop it; only the variable read when OpenBLAS loads does.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 import argparse
 import importlib
 import pkgutil

@@ -24,7 +24,13 @@ from tuner.acquisition import (
     posterior_mean_acquisition,
 )
 from tuner.models import MODEL_KINDS, fit_model
-from tuner.models._common import DEFAULT_PRIOR, as_inputs, as_targets, check_prior
+from tuner.models._common import (
+    DEFAULT_PRIOR,
+    NOISE_BOUNDS,
+    as_inputs,
+    as_targets,
+    check_prior,
+)
 from tuner.models.sfgp import fit_sfgp, fit_sfgp_cached
 from tuner.proposal import Proposal
 
@@ -81,7 +87,8 @@ def _propose_from_lf(
     if prior == "paper":
         lf_model = fit_sfgp(Xl, Yl, seed=seed, prior="paper")
     else:  # the very LF GP that AR1 and NARGP build on (fitted once per process)
-        lf_model = fit_sfgp_cached(Xl, Yl, seed=0, prior=prior)
+        lf_model = fit_sfgp_cached(Xl, Yl, seed=0, restarts=1, noise_bounds=NOISE_BOUNDS,
+                                   prior=prior)
     t1 = time.perf_counter()
     theta, _ = optimize_acquisition(posterior_mean_acquisition(lf_model), Xl.shape[1], seed=seed)
     t2 = time.perf_counter()

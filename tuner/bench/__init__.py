@@ -12,7 +12,9 @@ def single_threaded() -> Iterator[None]:
 
     On a shared 2-core host OpenBLAS's idle-spinning worker makes each tiny scipy L-BFGS-B step
     ~9 ms instead of ~0.1 ms (measured: AR1's HF-stage fit 3.3 s → 0.39 s), so benchmarks would time
-    thread contention, not the algorithms. threadpoolctl is optional (scikit-learn's helper).
+    thread contention, not the algorithms. threadpoolctl is optional (scikit-learn's helper), and
+    lowering a running pool does not stop all of it: ``hil-tune`` also sets OPENBLAS_NUM_THREADS=1
+    before numpy loads (hil_bridge/cli.py), which does.
     """
     import torch
 

@@ -62,6 +62,7 @@ from tuner.models._common import (
     FTOL,
     LENGTHSCALE_PRIOR,
     NOISE_BOUNDS,
+    SCREEN_MAXITER,
     as_two_fidelities,
     check_prior,
     dim_scaled_loc,
@@ -336,7 +337,9 @@ def _fit_recursive(
     maxiter: int,
 ) -> AR1GP:
     d = Xl.shape[-1]
-    lf = fit_sfgp_cached(Xl, Yl, seed=0, noise_bounds=noise_bounds, prior="auto")
+    # One start: with the LF set's ~80 points the evidence has one clear basin, and this fit is
+    # most of a first proposal's time (the HF stage below is ~0.1 s).
+    lf = fit_sfgp_cached(Xl, Yl, seed=0, restarts=1, noise_bounds=noise_bounds, prior="auto")
     centre, scale = float(lf.outcome_transform.means), float(lf.outcome_transform.stdvs)
     with torch.no_grad():
         post = lf.posterior(Xh)
@@ -390,7 +393,8 @@ def _fit_hf_stage(
     n = y.shape[0]
     ls_prior = LogNormalPrior(dim_scaled_loc(d) + DELTA_LOC_SHIFT, DIM_SCALED_SCALE)
     var_prior = GammaPrior(*DELTA_VARIANCE_PRIOR)
-    rho_prior = NormalPrior(*HF_RHO_PRIOR)
+    (rho_m, rho_s), (va, vb) = HF_RHO_PRIOR, DELTA_VARIANCE_PRIOR
+    ls_loc, ls_scale = float(ls_prior.loc), float(ls_prior.scale)
     lo, hi = noise_bounds
     r2 = _sq_dists(Xh)  # [d, n, n]
     ones = torch.ones(n, dtype=DTYPE)
@@ -405,23 +409,31 @@ def _fit_hf_stage(
         V = rho**2 * cov + s2 * _matern52(r2, ls) + (noise + JITTER) * eye
         L = torch.linalg.cholesky(V)
         a = y - rho * mu
-        Vi_a = torch.cholesky_solve(a.unsqueeze(-1), L).squeeze(-1)
-        Vi_1 = torch.cholesky_solve(ones.unsqueeze(-1), L).squeeze(-1)
-        s11 = ones @ Vi_1
-        beta = (ones @ Vi_a) / s11
-        quad = a @ Vi_a - beta**2 * s11  # (a − β1)ᵀ V⁻¹ (a − β1)
+        Vi = torch.cholesky_solve(torch.stack([a, ones], -1), L)  # [n, 2]: V⁻¹a, V⁻¹1
+        s11 = ones @ Vi[:, 1]
+        beta = (ones @ Vi[:, 0]) / s11
+        quad = a @ Vi[:, 0] - beta**2 * s11  # (a − β1)ᵀ V⁻¹ (a − β1)
         nll = 0.5 * (quad + 2.0 * torch.log(torch.diagonal(L)).sum() + torch.log(s11))
-        nlp = -(rho_prior.log_prob(rho) + var_prior.log_prob(s2) + ls_prior.log_prob(ls).sum())
+        # negative log priors up to constants (hand-written: torch.distributions cost more than
+        # the n_HF × n_HF algebra): Normal on ρ, Gamma on s², LogNormal on the lengthscales
+        log_ls = p[2 : 2 + d]
+        nlp = (
+            0.5 * ((rho - rho_m) / rho_s) ** 2
+            - (va - 1.0) * p[1] + vb * s2
+            + (log_ls + (log_ls - ls_loc) ** 2 / (2.0 * ls_scale**2)).sum()
+        )
         return nll + nlp, beta
 
+    # Cheap schedule as in fit_with_restarts: every start a few iterations, the best polished.
     starts = _hf_starts(y, mu, d, ls_prior, var_prior, seed)
-    best: tuple[float, np.ndarray] | None = None
-    for p0 in starts:
-        res = _minimise(objective, p0, maxiter)
-        if res is not None and (best is None or res[0] < best[0]):
-            best = res
-    if best is None:
+    screened = [_minimise(objective, p0, SCREEN_MAXITER) for p0 in starts]
+    screened = [r for r in screened if r is not None]
+    if not screened:
         raise RuntimeError("AR1's HF-stage fit failed from every start (degenerate data?)")
+    best = min(screened, key=lambda r: r[0])
+    polished = _minimise(objective, best[1], maxiter)
+    if polished is not None and polished[0] <= best[0]:
+        best = polished
     p = torch.as_tensor(best[1], dtype=DTYPE)
     with torch.no_grad():
         _, beta = objective(p)

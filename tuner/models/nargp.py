@@ -169,8 +169,7 @@ def fit_nargp(
         lf = fit_sfgp(Xl, Yl, seed=seed, restarts=restarts, noise_bounds=noise_bounds,
                       maxiter=maxiter, prior="paper")
     else:  # the LF set is fixed in stage 2: one LF fit per process (seed-independent)
-        lf = fit_sfgp_cached(Xl, Yl, seed=0, restarts=restarts, noise_bounds=noise_bounds,
-                             maxiter=maxiter, prior=prior)
+        lf = fit_sfgp_cached(Xl, Yl, seed=0, restarts=1, noise_bounds=noise_bounds, prior=prior)
     f_lo = float(Yl.min())
     f_span = float(Yl.max() - Yl.min()) or 1.0
     with torch.no_grad():
