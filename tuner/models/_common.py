@@ -9,9 +9,10 @@ Two prior sets (``prior=`` of every fit function, and of ``fit_model``):
 
 - ``"auto"`` (default): the dimension-scaled lengthscale prior of Hvarfner et al. (2024), BoTorch's
   own default, LogNormal(√2 + ½·ln d, √3) — its mode, 0.205·√d, grows with the dimension as the
-  typical distance between points does. Measured against Emukit on Currin (2-D), Park (4-D) and
-  Borehole (8-D) (bench/emukit_compare.py): the paper's Gamma(3, 6) is 2–14× worse on the 4-D and
-  8-D functions, because its mode of 1/3 forces a wiggly fit wherever the data do not contradict it.
+  typical distance between points does. Against Emukit on Currin (2-D), Park (4-D) and Borehole
+  (8-D) (bench/emukit_compare.py, RMSE ratio, median of 5 designs) it took AR1 / NARGP / SFGP on
+  Borehole from 6.6 / 5.0 / 2.1 (paper) to 0.99 / 0.79 / 1.6, on Park from 1.24 / 4.7 / 1.25 to
+  0.82 / 2.2 / 1.04; on Currin AR1 is worse (1.08 → 1.33; NARGP 1.21 → 1.18, SFGP 1.23 → 1.09).
 - ``"paper"``: Gamma(3, 6) on every lengthscale (shape 3, rate 6: mean 0.5, mode 1/3 on the [0,1]
   inputs), as the paper states for its 6-D θ; with it AR1 is the paper's joint fit (see ar1.py).
 """

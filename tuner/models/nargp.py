@@ -5,8 +5,16 @@
 
 Fit in two steps, as in the paper: the LF GP (an SFGP on the LF data), then the HF GP on
 [x_hf, μ_L(x_hf)]. The f-feature is min–max scaled by the LF training outputs so that it lives on
-~[0, 1] like the parameters and the same Gamma(3, 6) lengthscale prior means the same thing for
-all columns. All kernels are Matérn-5/2 (ARD on x) as the paper's implementation.
+~[0, 1] like the parameters. All kernels are Matérn-5/2. Priors (``prior=``):
+
+- ``"paper"``: Gamma(3, 6) on every lengthscale (Gamma(3, 2) on k_ρ's), ARD on x.
+- ``"auto"`` (default): the dimension-scaled LogNormal prior on δ's x-lengthscales, shifted to
+  longer modes for k_ρ (×e²: the LF→HF map varies slowly in x) and for k_f (×e: z is close to
+  linear); the HF GP's x-kernels share one lengthscale until there are 3·d HF points (Emukit's
+  NARGP is isotropic too). With 5 HF points and ARD the HF GP has more lengthscales than data:
+  on Park (4-D) isotropic x-kernels and the longer modes took the RMSE ratio to Emukit from 4.7
+  (paper) to 2.2; on Borehole from 5.0 to 0.8 (bench/emukit_compare.py). The LF GP is the
+  per-process memoised one that AR1 uses.
 
 Prediction propagates LF uncertainty: f_s = μ_L(x) + σ_L(x)·z_s with FIXED quasi-random normal
 draws z_s (scrambled Sobol, seeded at fit time, so the posterior is a deterministic, smooth
