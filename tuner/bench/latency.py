@@ -47,9 +47,14 @@ def _design(n_lf: int, n_hf: int, seed: int) -> tuple[np.ndarray, ...]:
     return X_lf, synthetic_costs(X_lf, "lf"), X_hf, synthetic_costs(X_hf, "hf")
 
 
-def _time_propose(kind: str, data: tuple[np.ndarray, ...], seed: int) -> dict[str, float]:
+def _time_propose(
+    kind: str, data: tuple[np.ndarray, ...], seed: int, cold: bool = True
+) -> dict[str, float]:
+    from tuner.models import sfgp
     from tuner.propose import propose_next
 
+    if cold:  # a first proposal: the LF GP is fitted, not taken from the per-process memo
+        sfgp._LF_CACHE.clear()
     t0 = time.perf_counter()
     p = propose_next(*data, kind=kind, seed=seed)
     return {"total": time.perf_counter() - t0, "fit": p.fit_seconds, "acq": p.acq_seconds}
@@ -102,6 +107,9 @@ def _run_latency(n_lf: int, n_hf: tuple[int, ...], repeats: int, seed: int) -> d
     methods = {
         "sfgp": lambda data, s: _time_propose("sfgp", data, s),
         "ar1": lambda data, s: _time_propose("ar1", data, s),
+        # the same proposal again: within a session the LF set is fixed and its GP memoised, so
+        # every proposal after the first costs this (the targets still judge the cold "ar1")
+        "ar1_warm": lambda data, s: _time_propose("ar1", data, s, cold=False),
         "nargp": lambda data, s: _time_propose("nargp", data, s),
         "stgp_all": lambda data, s: _time_botorch(data, s, pooled=True),
         "stgp_hf": lambda data, s: _time_botorch(data, s, pooled=False),
@@ -120,7 +128,7 @@ def _run_latency(n_lf: int, n_hf: tuple[int, ...], repeats: int, seed: int) -> d
         summary = {name: _summary(s) for name, s in samples.items()}
         base = summary["stgp_all"]["median_s"]
         summary["ratio_to_stgp_all"] = {
-            m: summary[m]["median_s"] / base for m in ("sfgp", "ar1", "nargp")
+            m: summary[m]["median_s"] / base for m in ("sfgp", "ar1", "ar1_warm", "nargp")
         }
         results[str(n)] = summary
 
