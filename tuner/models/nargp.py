@@ -5,8 +5,16 @@
 
 Fit in two steps, as in the paper: the LF GP (an SFGP on the LF data), then the HF GP on
 [x_hf, μ_L(x_hf)]. The f-feature is min–max scaled by the LF training outputs so that it lives on
-~[0, 1] like the parameters and the same Gamma(3, 6) lengthscale prior means the same thing for
-all columns. All kernels are Matérn-5/2 (ARD on x) as the paper's implementation.
+~[0, 1] like the parameters. All kernels are Matérn-5/2. Priors (``prior=``):
+
+- ``"paper"``: Gamma(3, 6) on every lengthscale (Gamma(3, 2) on k_ρ's), ARD on x.
+- ``"auto"`` (default): the dimension-scaled LogNormal prior on δ's x-lengthscales, shifted to
+  longer modes for k_ρ (×e²: the LF→HF map varies slowly in x) and for k_f (×e: z is close to
+  linear); the HF GP's x-kernels share one lengthscale until there are 3·d HF points (Emukit's
+  NARGP is isotropic too). With 5 HF points and ARD the HF GP has more lengthscales than data:
+  on Park (4-D) isotropic x-kernels and the longer modes took the RMSE ratio to Emukit from 4.7
+  (paper) to 2.2; on Borehole from 5.0 to 0.8 (bench/emukit_compare.py). The LF GP is the
+  per-process memoised one that AR1 uses.
 
 Prediction propagates LF uncertainty: f_s = μ_L(x) + σ_L(x)·z_s with FIXED quasi-random normal
 draws z_s (scrambled Sobol, seeded at fit time, so the posterior is a deterministic, smooth
@@ -29,26 +37,37 @@ from botorch.posteriors import GPyTorchPosterior
 from botorch.sampling.qmc import NormalQMCEngine
 from gpytorch.distributions import MultivariateNormal
 from gpytorch.likelihoods import GaussianLikelihood
+from gpytorch.priors import LogNormalPrior
 from linear_operator.operators import DiagLinearOperator
 from torch import Tensor
 
 from tuner.models._common import (
     DEFAULT_MAXITER,
+    DEFAULT_PRIOR,
+    DIM_SCALED_SCALE,
     DTYPE,
+    LENGTHSCALE_PRIOR,
     NOISE_BOUNDS,
     as_two_fidelities,
+    check_prior,
+    dim_scaled_loc,
     fit_with_restarts,
     matern_ard,
     noise_interval,
     sample_lengthscales,
     scaled,
 )
-from tuner.models.sfgp import fit_sfgp
+from tuner.models.sfgp import fit_sfgp, fit_sfgp_cached
 
 DEFAULT_N_MC = 32  # 1-D scrambled-Sobol normal draws: ample for two moments
 # k_ρ(x) scales how the HF depends on the LF value; it should vary slowly in x or the LF
 # information cannot carry beyond the few HF points. Gamma(3, 2): mean 1.5, mode 1.
-RHO_LENGTHSCALE_PRIOR = (3.0, 2.0)
+RHO_LENGTHSCALE_PRIOR = (3.0, 2.0)  # prior="paper"
+# prior="auto": log-shifts of the dimension-scaled prior for k_ρ (slower than δ) and for k_f
+# (modes e² ≈ 7.4× and e ≈ 2.7× the dimension-scaled one: z(f) near linear, k_ρ slower than δ)
+RHO_LOC_SHIFT = 2.0
+F_LOC_SHIFT = 1.0
+ARD_MIN_POINTS_PER_DIM = 3  # the HF GP's x-kernels get one lengthscale per input from 3·d points
 
 
 class NARGP(Model):
@@ -102,14 +121,27 @@ class NARGP(Model):
 
 
 def build_hf_gp(
-    X_aug: Tensor, Y: Tensor, *, noise_bounds: tuple[float, float] = NOISE_BOUNDS
+    X_aug: Tensor,
+    Y: Tensor,
+    *,
+    noise_bounds: tuple[float, float] = NOISE_BOUNDS,
+    prior: str = DEFAULT_PRIOR,
 ) -> SingleTaskGP:
     """HF GP on [x, f̃] with k_ρ(x)·k_f(f̃) + k_δ(x); unfitted."""
     d = X_aug.shape[-1] - 1
     x_dims = tuple(range(d))
-    k_rho = matern_ard(d, active_dims=x_dims, lengthscale_prior=RHO_LENGTHSCALE_PRIOR)
-    k_rho_f = scaled(k_rho * matern_ard(1, active_dims=(d,)))
-    k_delta = scaled(matern_ard(d, active_dims=x_dims), 0.1)
+    if check_prior(prior) == "paper":
+        rho_ls, f_ls, delta_ls = RHO_LENGTHSCALE_PRIOR, LENGTHSCALE_PRIOR, LENGTHSCALE_PRIOR
+    else:
+        rho_ls = LogNormalPrior(dim_scaled_loc(d) + RHO_LOC_SHIFT, DIM_SCALED_SCALE)
+        f_ls = LogNormalPrior(dim_scaled_loc(1) + F_LOC_SHIFT, DIM_SCALED_SCALE)
+        delta_ls = LogNormalPrior(dim_scaled_loc(d), DIM_SCALED_SCALE)
+    # prior="auto": one lengthscale per kernel over x (not one per input) until the HF data can
+    # identify d of them
+    ard = prior == "paper" or X_aug.shape[0] >= ARD_MIN_POINTS_PER_DIM * d
+    k_rho = matern_ard(d, active_dims=x_dims, lengthscale_prior=rho_ls, ard=ard)
+    k_rho_f = scaled(k_rho * matern_ard(1, active_dims=(d,), lengthscale_prior=f_ls))
+    k_delta = scaled(matern_ard(d, active_dims=x_dims, lengthscale_prior=delta_ls, ard=ard), 0.1)
     likelihood = GaussianLikelihood(noise_constraint=noise_interval(noise_bounds)).to(X_aug)
     return SingleTaskGP(
         X_aug,
@@ -137,15 +169,21 @@ def fit_nargp(
     n_mc: int = DEFAULT_N_MC,
     noise_bounds: tuple[float, float] = NOISE_BOUNDS,
     maxiter: int = DEFAULT_MAXITER,
+    prior: str = DEFAULT_PRIOR,
 ) -> NARGP:
     """Fit LF GP, then the HF GP on [x, μ_L(x)]; ``n_mc`` fixed draws for prediction."""
     Xl, Yl, Xh, Yh = as_two_fidelities(X_lf, Y_lf, X_hf, Y_hf, "NARGP")
-    lf = fit_sfgp(Xl, Yl, seed=seed, restarts=restarts, noise_bounds=noise_bounds, maxiter=maxiter)
+    if check_prior(prior) == "paper":
+        lf = fit_sfgp(Xl, Yl, seed=seed, restarts=restarts, noise_bounds=noise_bounds,
+                      maxiter=maxiter, prior="paper")
+    else:  # the LF set is fixed in stage 2: one LF fit per process (seed-independent)
+        lf = fit_sfgp_cached(Xl, Yl, seed=0, restarts=1, noise_bounds=noise_bounds, prior=prior)
     f_lo = float(Yl.min())
     f_span = float(Yl.max() - Yl.min()) or 1.0
     with torch.no_grad():
         f_hf = lf.posterior(Xh).mean
-    hf = build_hf_gp(torch.cat([Xh, (f_hf - f_lo) / f_span], -1), Yh, noise_bounds=noise_bounds)
+    X_aug = torch.cat([Xh, (f_hf - f_lo) / f_span], -1)
+    hf = build_hf_gp(X_aug, Yh, noise_bounds=noise_bounds, prior=prior)
     fit_with_restarts(hf, lambda g: _perturb(hf, g), restarts=restarts, seed=seed, maxiter=maxiter)
     z = NormalQMCEngine(d=1, seed=0 if seed is None else int(seed)).draw(n_mc).squeeze(-1)
     model = NARGP(lf, hf, f_lo, f_span, z)
