@@ -11,11 +11,13 @@ handled here, not left to callers:
 - the Notifier's reader thread dies on the first receive error unless a listener handles it:
   ours does (counted, throttled, reported in ``health``), and a supervisor task replaces a
   Notifier whose thread died anyway;
-- a cyclic send task stops on its first send error: the tool heartbeat is a thread of our own
-  that counts send errors and keeps going. It is a thread, not a loop task, so that a loop
-  busy for 100 ms (a telemetry burst, a console redraw, GIL contention) does not cost the
-  ECU's 200 ms heartbeat timeout and abort a lap on the track; it is gated on the loop being
-  alive (a loop stuck for more than ``LOOP_STALE_S`` stops it, so the ECU falls back);
+- the tool heartbeat must not depend on what else the process does (:mod:`hil_bridge.heartbeat`):
+  on SocketCAN the kernel's broadcast manager sends it (no thread, no GIL on its path) under a
+  lease of ``LOOP_STALE_S`` that the supervisor task on the event loop renews, so a loop stuck
+  (or a process stopped) for longer lets the kernel stop beating and the ECU fall back, and a
+  dead process's socket takes the beat with it. On other buses (the in-process ``virtual``
+  one) it is a thread of our own, gated on the loop being alive for ``LOOP_STALE_S``, that
+  counts send errors and keeps going (python-can's cyclic task stops on its first error);
 - the frame handler never lets an exception escape into the Notifier.
 
 Safety rules the client enforces whatever its caller does: θ outside the safe envelope is
@@ -62,6 +64,12 @@ from dbc.errors import HilTunerError
 from dbc.lap_contract import TELEMETRY_MESSAGES
 from dbc.theta import to_normalised, to_physical, validate_theta
 from hil_bridge.envelope import Envelope
+from hil_bridge.heartbeat import (
+    HB_TOOL_ID,
+    KernelHeartbeat,
+    ThreadHeartbeat,
+    socketcan_channel,
+)
 from hil_bridge.mcap_log import EventKind, McapLogWriter
 from hil_bridge.recorder import LapRecorder, LapResult, Sample, decode_stats_delta
 
@@ -81,8 +89,10 @@ _WATCH_PERIOD_S = 0.02
 #: The loop handles received frames for at most this long per callback, then lets timers run.
 DRAIN_BUDGET_S = 0.02
 _SUPERVISE_PERIOD_S = 0.05
-#: The heartbeat thread stops beating when the event loop has not ticked for this long.
+#: The heartbeat stops when the event loop has not ticked (renewed its lease) for this long.
 LOOP_STALE_S = 1.0
+#: How the tool heartbeat is sent: "auto" (kernel BCM on SocketCAN, else a thread), or forced.
+HEARTBEAT_KINDS = ("auto", "kernel", "thread")
 
 _RETRIED_NACKS = (NackReason.INCOMPLETE, NackReason.TIMEOUT)
 _ARM_REFUSALS = (LapReason.NO_CONFIRMED_SET, LapReason.HEARTBEAT_LOST, LapReason.NOT_ARMED)
@@ -145,6 +155,7 @@ class BridgeHealth:
     tx_errors: int
     rx_errors: int
     heartbeats_skipped: int  # beats withheld because the event loop was stuck
+    heartbeat: str  # how HB_TOOL is sent: "kernel-bcm" or "thread"
     handler_errors: int
     notifier_restarts: int
     last_error: str | None
@@ -251,9 +262,13 @@ class EcuClient:
         retries: int = 3,
         max_lost: int = 0,
         heartbeat_period: float = 0.1,
+        heartbeat: str = "auto",
+        loop_stale_s: float = LOOP_STALE_S,
     ) -> None:
-        if ack_timeout <= 0 or heartbeat_period <= 0:
-            raise ValueError("ack_timeout and heartbeat_period must be > 0")
+        if ack_timeout <= 0 or heartbeat_period <= 0 or loop_stale_s <= 0:
+            raise ValueError("ack_timeout, heartbeat_period and loop_stale_s must be > 0")
+        if heartbeat not in HEARTBEAT_KINDS:
+            raise ValueError(f"heartbeat must be one of {', '.join(HEARTBEAT_KINDS)}")
         if retries < 0 or max_lost < 0:
             raise ValueError("retries and max_lost must be >= 0")
         self.bus = bus
@@ -263,14 +278,15 @@ class EcuClient:
         self.retries = int(retries)
         self.max_lost = int(max_lost)
         self.heartbeat_period = float(heartbeat_period)
+        self.heartbeat_kind = heartbeat
+        #: how long the event loop may stall before the heartbeat stops (the kernel's lease)
+        self.loop_stale_s = float(loop_stale_s)
         self.codec = Codec()
         self._loop: asyncio.AbstractEventLoop | None = None
         self._notifier: can.Notifier | None = None
         self._tasks: list[asyncio.Task[None]] = []
-        self._hb_thread: threading.Thread | None = None
-        self._hb_stop = threading.Event()
+        self._heartbeat: KernelHeartbeat | ThreadHeartbeat | None = None
         self._loop_tick = 0.0
-        self._hb_skipped = 0
         self._closed = False
         self._confirmed: WriteResult | None = None
         self._next_id = 1
@@ -302,11 +318,30 @@ class EcuClient:
         self._notifier = can.Notifier(self.bus, [_Listener(self)])
         self._loop_tick = time.monotonic()
         self._tasks = [asyncio.create_task(self._supervise(), name="hil-client-supervisor")]
-        self._hb_stop.clear()
-        self._hb_thread = threading.Thread(
-            target=self._heartbeat, name="hil-tool-heartbeat", daemon=True
-        )
-        self._hb_thread.start()
+        self._heartbeat = self._start_heartbeat()
+
+    def _start_heartbeat(self) -> KernelHeartbeat | ThreadHeartbeat:
+        """The kernel's broadcast manager on SocketCAN (unless told otherwise), else a thread;
+        started. Raises can.CanError when "kernel" is asked for and the bus cannot do it."""
+        channel = socketcan_channel(self.bus)
+        if self.heartbeat_kind != "thread" and channel is not None:
+            beat = None
+            try:
+                beat = KernelHeartbeat(channel, self.heartbeat_period, self.loop_stale_s)
+                beat.start()
+                return beat
+            except OSError as exc:
+                if beat is not None:
+                    beat.close()
+                if self.heartbeat_kind == "kernel":
+                    raise can.CanOperationError(f"no kernel heartbeat on {channel}: {exc}") from exc
+                self._last_error = f"kernel heartbeat unavailable ({exc}); using a thread"
+        elif self.heartbeat_kind == "kernel":
+            raise can.CanOperationError("the kernel heartbeat needs a SocketCAN bus")
+        beat = ThreadHeartbeat(self._send, lambda: self._loop_tick, self.heartbeat_period,
+                               self.loop_stale_s)
+        beat.start()
+        return beat
 
     async def close(self) -> None:
         """Stop heartbeat and reception (a running lap is aborted first). Idempotent."""
@@ -316,9 +351,8 @@ class EcuClient:
         if self._lap is not None:
             self._safe_abort(AbortReason.SHUTDOWN)
         self._closed = True
-        self._hb_stop.set()
-        if self._hb_thread is not None:
-            self._hb_thread.join(1.0)
+        if self._heartbeat is not None:
+            self._heartbeat.close()
         for task in self._tasks:
             task.cancel()
         await asyncio.gather(*self._tasks, return_exceptions=True)
@@ -361,28 +395,18 @@ class EcuClient:
         if self.log is not None:
             self.log.log_event(kind, data)
 
-    def _heartbeat(self) -> None:
-        """Heartbeat thread: HB_TOOL every period while the event loop is alive."""
-        next_at = time.monotonic()
-        while not self._hb_stop.wait(max(0.0, next_at - time.monotonic())):
-            now = time.monotonic()
-            if now - self._loop_tick > LOOP_STALE_S:
-                self._hb_skipped += 1  # the application hangs: let the ECU fall back
-            else:
-                try:
-                    self._send(self.codec.encode("HB_TOOL"))
-                except can.CanError:
-                    pass  # counted in _send; the next beat tries again
-            next_at += self.heartbeat_period
-            if next_at < now:  # we were not scheduled for a while: do not burst to catch up
-                next_at = now + self.heartbeat_period
-
     async def _supervise(self) -> None:
-        """Tick the loop-alive stamp; replace a Notifier whose reader thread died (python-can
-        gives no callback for that)."""
+        """Tick the loop-alive stamp and renew the heartbeat's lease; replace a Notifier whose
+        reader thread died (python-can gives no callback for that)."""
         while True:
             await asyncio.sleep(_SUPERVISE_PERIOD_S)
-            self._loop_tick = time.monotonic()
+            self._loop_tick = now = time.monotonic()
+            if self._heartbeat is not None and not self._closed:
+                try:
+                    self._heartbeat.renew(now)
+                except OSError as exc:  # e.g. the interface went down: try again next tick
+                    self._tx_errors += 1
+                    self._last_error = f"heartbeat renewal: {exc}"
             notifier = self._notifier
             if notifier is None or self._closed or _reader_alive(notifier):
                 continue
@@ -424,9 +448,20 @@ class EcuClient:
 
     def _on_frame(self, msg: can.Message) -> None:
         now = time.monotonic()
+        log = self.log
+        if msg.arbitration_id == HB_TOOL_ID and not msg.is_extended_id and isinstance(
+            self._heartbeat, KernelHeartbeat
+        ):
+            # our own kernel-sent heartbeat, seen by our raw socket (with the kernel's time of
+            # sending): logged as sent, like every frame the client sends itself
+            self._tx += 1
+            self._tx_rate.tick(now)
+            if log is not None:
+                msg.is_rx = False
+                log.log_frame(msg)
+            return
         self._rx += 1
         self._rx_rate.tick(now)
-        log = self.log
         if log is not None:
             log.log_frame(msg)
         if msg.is_error_frame:
@@ -739,7 +774,8 @@ class EcuClient:
             error_frames=self._error_frames,
             tx_errors=self._tx_errors,
             rx_errors=self._rx_errors,
-            heartbeats_skipped=self._hb_skipped,
+            heartbeats_skipped=self._heartbeat.skipped if self._heartbeat else 0,
+            heartbeat=self._heartbeat.kind if self._heartbeat else "none",
             handler_errors=self._handler_errors,
             notifier_restarts=self._notifier_restarts,
             last_error=self._last_error,
