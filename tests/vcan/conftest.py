@@ -2,7 +2,9 @@
 
 Why these helpers: the product talks to the car through the kernel's CAN stack, so these tests
 put independent processes on one bus (a simulated ECU, the bridge, can-utils) the way the car
-will. The guest runs Python about 12x slower than the host, hence the generous start-up waits.
+will. The guest runs Python about 12x slower than the host, and much slower again when other jobs
+load the host: every wait here is derived from a calibration at the start of the session
+(:class:`GuestTiming`, printed in pytest's header), not guessed.
 
 On a machine without SocketCAN every test here is skipped with the reason; inside the VM
 (VCAN_REQUIRED=1, set by run_vm.sh) the same condition is an error, so a broken VM cannot pass.
@@ -24,12 +26,20 @@ from pathlib import Path
 
 import can
 import pytest
+from guest_timing import child_start_timeout, guest_timing, stop_timeout
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 VCAN_CHANNEL = os.environ.get("VCAN_CHANNEL", "vcan0")
-# A child Python in the guest needs seconds just to import python-can (numpy+cantools: ~13 s).
-CHILD_START_TIMEOUT_S = 90.0
-STOP_TIMEOUT_S = 10.0
+
+
+def pytest_report_header(config: pytest.Config) -> str | None:
+    if socketcan_unavailable_reason(VCAN_CHANNEL) is not None:
+        return None
+    t = guest_timing()
+    startup = "unknown" if t.startup_s is None else f"{t.startup_s:.0f} s"
+    return (f"guest timing: workload {t.workload_s:.3f} s (x{t.speed_factor:.2f} of an idle "
+            f"guest), longest 10 ms-sleep stall {t.stall_s * 1e3:.0f} ms, pytest start-up "
+            f"{startup}; child start limit {child_start_timeout():.0f} s")
 
 
 def socketcan_unavailable_reason(channel: str) -> str | None:
@@ -121,8 +131,10 @@ class ChildProcess:
         with self._changed:
             return "\n".join(self._lines)
 
-    def wait_for_line(self, pattern: str, timeout: float = CHILD_START_TIMEOUT_S) -> re.Match:
-        """Wait until a line matches `pattern` (re.search); fail with the output otherwise."""
+    def wait_for_line(self, pattern: str, timeout: float | None = None) -> re.Match:
+        """Wait until a line matches `pattern` (re.search); fail with the output otherwise.
+        The default limit is :func:`child_start_timeout` (a child's start-up)."""
+        timeout = child_start_timeout() if timeout is None else timeout
         regex = re.compile(pattern)
         deadline = time.monotonic() + timeout
         seen = 0
@@ -146,13 +158,14 @@ class ChildProcess:
                     )
                 self._changed.wait(min(remaining, 0.5))
 
-    def wait(self, timeout: float = CHILD_START_TIMEOUT_S) -> int:
+    def wait(self, timeout: float | None = None) -> int:
         """Wait for the child to exit by itself; its exit status."""
+        timeout = child_start_timeout() if timeout is None else timeout
         try:
             status = self.popen.wait(timeout)
         except subprocess.TimeoutExpired:
             pytest.fail(f"{self.argv} still running after {timeout} s:\n{self.output}")
-        self._reader.join(STOP_TIMEOUT_S)
+        self._reader.join(stop_timeout())
         return status
 
     def stop(self) -> int:
@@ -160,11 +173,11 @@ class ChildProcess:
         if self.popen.poll() is None:
             self.popen.send_signal(signal.SIGTERM)
             try:
-                self.popen.wait(STOP_TIMEOUT_S)
+                self.popen.wait(stop_timeout())
             except subprocess.TimeoutExpired:
                 self.popen.kill()
-                self.popen.wait(STOP_TIMEOUT_S)
-        self._reader.join(STOP_TIMEOUT_S)
+                self.popen.wait(stop_timeout())
+        self._reader.join(stop_timeout())
         return self.popen.returncode
 
 
@@ -230,8 +243,9 @@ class CandumpCapture:
         fields = line.split()
         return len(fields) >= 3 and fields[2].split("#")[0] == f"{self.SYNC_ID:08X}"
 
-    def wait_ready(self, timeout: float = 20.0) -> None:
+    def wait_ready(self, timeout: float | None = None) -> None:
         """Send sync frames until candump has logged one: from then on nothing is missed."""
+        timeout = guest_timing().hang_guard(10.0) if timeout is None else timeout
         deadline = time.monotonic() + timeout
         with can.Bus(interface="socketcan", channel=self._channel) as bus:
             while not any(self._is_sync(line) for line in self._lines()):
@@ -242,12 +256,13 @@ class CandumpCapture:
                 bus.send(can.Message(arbitration_id=self.SYNC_ID, is_extended_id=True))
                 time.sleep(0.1)
 
-    def sync(self, bus: can.BusABC, timeout: float = 20.0) -> None:
+    def sync(self, bus: can.BusABC, timeout: float | None = None) -> None:
         """Send a unique sync frame through `bus` and wait until candump has logged it.
 
         Frames from one socket arrive in order, so everything sent through `bus` before is
         in the file when this returns (whether it passed candump's filters or not).
         """
+        timeout = guest_timing().hang_guard(10.0) if timeout is None else timeout
         nonce = os.urandom(8)
         marker = f"{self.SYNC_ID:08X}#{nonce.hex().upper()}"
         bus.send(can.Message(arbitration_id=self.SYNC_ID, data=nonce, is_extended_id=True))
@@ -261,8 +276,11 @@ class CandumpCapture:
         """The logged lines other than sync frames."""
         return [line for line in self._lines() if not self._is_sync(line)]
 
-    def wait_for_frames(self, count: int, timeout: float = 20.0) -> list[str]:
+    def wait_for_frames(
+        self, count: int, timeout: float | None = None
+    ) -> list[str]:
         """Wait until at least `count` non-sync frames are logged; those lines."""
+        timeout = guest_timing().hang_guard(10.0) if timeout is None else timeout
         deadline = time.monotonic() + timeout
         while len(lines := self.frame_lines()) < count:
             if time.monotonic() > deadline:
@@ -278,10 +296,10 @@ class CandumpCapture:
         if self.popen.poll() is None:
             self.popen.send_signal(signal.SIGINT)
             try:
-                self.popen.wait(STOP_TIMEOUT_S)
+                self.popen.wait(stop_timeout())
             except subprocess.TimeoutExpired:
                 self.popen.kill()
-                self.popen.wait(STOP_TIMEOUT_S)
+                self.popen.wait(stop_timeout())
         if self.popen.stderr:
             self.popen.stderr.close()
         self._file.close()
@@ -302,7 +320,7 @@ class CanUtils:
             check=False,
             capture_output=True,
             text=True,
-            timeout=30,
+            timeout=guest_timing().hang_guard(15.0),
         )
         if result.returncode != 0:
             pytest.fail(f"cansend {self.channel} {frame} failed: {result.stderr.strip()}")

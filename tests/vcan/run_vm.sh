@@ -5,12 +5,15 @@
 # host's own file system (read-only; .vcan-out/ is shared read-write for results).
 #
 # Usage: tests/vcan/run_vm.sh [pytest args...]     e.g. tests/vcan/run_vm.sh -k filters -x
+#        tests/vcan/run_vm.sh --python ARGS...      runs the venv's python ARGS in the guest
+#                                                   instead (e.g. -m hil_bridge.bench_heartbeat)
 # Exit status: pytest's, from inside the guest; 2 when prerequisites are missing; 124 when the
 # VM does not boot or the run exceeds its time limit; 3 when the guest ends without a result.
 #
 # Environment (all optional):
 #   VCAN_OUT            results folder (default <repo>/.vcan-out): junit.xml, pytest.log, pytest.rc
-#   VCAN_TIMEOUT        seconds for the whole VM run (default 600)
+#   VCAN_TIMEOUT        seconds for the whole VM run (default 3600: a last resort)
+#   VCAN_IDLE_TIMEOUT   seconds the tests may print nothing before the VM is stopped (default 900)
 #   VCAN_BOOT_TIMEOUT   seconds until the guest must have started its script (default 180)
 #   VCAN_KERNEL         kernel image to boot (default: that of the installed linux-image-<arch>)
 #   VCAN_CPUS, VCAN_MEMORY   guest size (default 2, 2G)
@@ -35,6 +38,20 @@ if [[ "${1:-}" == --in-guest ]]; then
     fi
     ip link set up vcan0 || guest_fail "ip link set up vcan0 failed"
     cd "$repo_root"
+    # When Python was launched: tests/vcan/guest_timing.py derives start-up limits from it.
+    VCAN_PYTHON_LAUNCHED="$(date +%s.%N)"
+    export VCAN_PYTHON_LAUNCHED
+    if [[ "${1:-}" == --python ]]; then
+        # A script instead of the tests (e.g. a benchmark): run_vm.sh --python -m MODULE ARGS
+        shift
+        set +e
+        PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 "$venv_bin/python" "$@" 2>&1 \
+            | tee "$out_dir/pytest.log"
+        status=${PIPESTATUS[0]}
+        set -e
+        echo "$status" >"$out_dir/pytest.rc"
+        exit "$status"
+    fi
     # The guest's root is the host's, read-only: no caches, no bytecode. VCAN_REQUIRED makes the
     # conftest fail (not skip) if SocketCAN is not usable, so a broken VM cannot pass silently.
     # Hypothesis's plugin alone costs ~10 s of start-up in the emulated guest; VM tests do
@@ -140,7 +157,12 @@ trap cleanup EXIT
 trap 'say "interrupted; stopping the VM"; exit 130' INT
 trap 'say "terminated; stopping the VM"; exit 143' TERM
 
-total_timeout="${VCAN_TIMEOUT:-600}"
+# Hang guards, not estimates of the run's length: that length depends on what else loads the
+# host (130 s idle, 427 s and more loaded). A hung run is caught by its silence: no new line in
+# the guest's log for VCAN_IDLE_TIMEOUT (the slowest single step, a child Python's start-up plus
+# a lap in a loaded guest, takes a few minutes); VCAN_TIMEOUT only bounds the whole.
+total_timeout="${VCAN_TIMEOUT:-3600}"
+idle_timeout="${VCAN_IDLE_TIMEOUT:-900}"
 boot_timeout="${VCAN_BOOT_TIMEOUT:-180}"
 
 # The exec line is run by the guest's /bin/sh: single-quote every word so any path works.
@@ -152,7 +174,7 @@ done
 
 # vng finds virtme-run and friends on PATH.
 export PATH="$venv_bin:$PATH"
-say "booting $kernel (software emulation; boot takes 15-45 s, limit ${boot_timeout} s, total ${total_timeout} s)"
+say "booting $kernel (software emulation; boot takes 15-45 s, limit ${boot_timeout} s; silence limit ${idle_timeout} s, total ${total_timeout} s)"
 started=$SECONDS
 
 # stdin is /dev/null on purpose: CI has none, and qemu must never wait on or grab a terminal.
@@ -168,14 +190,27 @@ timeout --kill-after=20 "$total_timeout" \
 vm_pid=$!
 
 boot_reported=0
+log_size=0
+last_output=$SECONDS
 while kill -0 "$vm_pid" 2>/dev/null; do
     if ((!boot_reported)) && [[ -e "$out_dir/booted" ]]; then
         say "guest up after $((SECONDS - started)) s"
         boot_reported=1
+        last_output=$SECONDS
     fi
     if ((!boot_reported && SECONDS - started > boot_timeout)); then
         say "the VM did not boot within ${boot_timeout} s; stopping it"
         exit 124
+    fi
+    if ((boot_reported)); then
+        size="$(stat -c %s "$out_dir/pytest.log" 2>/dev/null || echo 0)"
+        if ((size != log_size)); then
+            log_size=$size
+            last_output=$SECONDS
+        elif ((SECONDS - last_output > idle_timeout)); then
+            say "the guest printed nothing for ${idle_timeout} s; stopping the VM (log: $results_dir/pytest.log)"
+            exit 124
+        fi
     fi
     sleep 1
 done

@@ -33,6 +33,7 @@ import can
 import numpy as np
 import pytest
 from cantools.errors import Error as CantoolsError
+from guest_timing import child_start_timeout, guest_timing
 
 from dbc import (
     AbortReason,
@@ -52,7 +53,7 @@ from dbc import (
 )
 from dbc.database import data_id, message
 from dbc.theta import to_normalised, to_physical
-from hil_bridge.client import SyncEcuClient
+from hil_bridge.client import LOOP_STALE_S, SyncEcuClient
 from hil_bridge.recorder import LapResult
 from hil_bridge.replay import replay_file
 from sim_ecu.lap import simulate_laps
@@ -68,14 +69,23 @@ THETA_ARG = ",".join(f"{v:g}" for v in THETA)
 # on an idle host, but with the host loaded by other jobs it ran at ~1x even when asked for 4x;
 # at 2x the ECU and the bridge need half the CPU per second that 4x needs.
 TIME_SCALE = 2.0
-# Not the ECU's 0.2 s default: with the host loaded by other jobs, gaps of up to 248 ms between
-# the bridge's heartbeats were measured on the wire in the guest (no log; with an MCAP log up to
-# 1.4 s). The fallback itself is the same with any timeout.
-HEARTBEAT_TIMEOUT_S = 1.0
+# Every limit below comes from the guest's timing measured at the start of the session
+# (conftest.GuestTiming): tolerances the product must meet are 10x the longest scheduling stall
+# measured (at least the floor given), hang guards scale with the measured slowdown.
+TIMING = guest_timing()
+# The ECU's heartbeat timeout, and the bridge's lease (how long its event loop may stall before
+# its heartbeat stops), for tests that are not about the car's 0.2 s: the fallback itself is
+# the same with any timeout. (With the bridge's old heartbeat thread, gaps of up to 248 ms were
+# measured on the wire in the loaded guest, and a CI run lost its lap to HEARTBEAT_LOST with 1 s;
+# the heartbeat is now sent by the kernel, see hil_bridge/heartbeat.py.)
+HEARTBEAT_TIMEOUT_S = TIMING.tolerance(1.0)
+BRIDGE_LEASE_S = TIMING.tolerance(1.0)
 # The bridge's default ack timeout (0.25 s) is as tight; a retry would hide what test 1 checks.
-ACK_TIMEOUT_S = 1.0
-CHILD_START_S = 90.0  # a child Python in the guest needs ~13 s just for its imports
-LAP_WALL_LIMIT_S = 120.0
+ACK_TIMEOUT_S = TIMING.tolerance(1.0)
+CHILD_START_S = child_start_timeout()
+LAP_WALL_LIMIT_S = TIMING.hang_guard(60.0)
+WAIT_S = TIMING.hang_guard(10.0)  # for a frame that must come (hang guard)
+CLIENT = {"ack_timeout": ACK_TIMEOUT_S, "loop_stale_s": BRIDGE_LEASE_S}
 TELEMETRY = ("TELEM_TRACKING", "TELEM_STEER", "TELEM_PROGRESS")
 
 
@@ -140,7 +150,7 @@ class BusWatch:
         *,
         after: Seen | None = None,
         since: float = 0.0,
-        timeout: float = 10.0,
+        timeout: float = WAIT_S,
         **expected: float,
     ) -> Seen:
         """The first frame of `name` with the `expected` signal values (after/since as in
@@ -274,7 +284,7 @@ def hil_tune_lap(spawn: Callable[..., ChildProcess], channel: str) -> ChildProce
 def lap_end(watch: BusWatch, running: Seen) -> Seen:
     """The ECU's first end-of-lap status after `running`."""
     ends = (LapState.COMPLETED, LapState.FAILED, LapState.ABORTED)
-    deadline = time.monotonic() + 10.0
+    deadline = time.monotonic() + WAIT_S
     while time.monotonic() < deadline:
         for s in watch.frames("LAP_STATUS", after=running):
             if s.signals["state"] in ends:
@@ -299,7 +309,7 @@ def test_a_parameter_write_is_acknowledged_with_the_crc_of_the_applied_set(
     applied = quantise(to_physical(np.array(THETA)).tolist())
     with (
         BusWatch(vcan_channel, "PARAM_ACK", "HB_ECU") as watch,
-        SyncEcuClient(open_bus(), ack_timeout=ACK_TIMEOUT_S) as client,
+        SyncEcuClient(open_bus(), **CLIENT) as client,
     ):
         written = client.write_params(THETA)
         ack = watch.wait_for("PARAM_ACK", set_id=written.set_id)
@@ -330,6 +340,8 @@ class DrivenLap:
     injected: tuple[str, ...]  # frames sent with cansend during the lap
     running_at: float  # kernel timestamps of the ECU's RUNNING and COMPLETED status
     completed_at: float
+    heartbeat: str  # how the bridge sent HB_TOOL (its health report)
+    beats: tuple[Seen, ...]  # HB_TOOL on the wire from RUNNING to the end of the lap
 
 
 def _bad_crc_tracking_frame() -> str:
@@ -354,7 +366,7 @@ def driven_lap(
     bus = with_large_receive_buffer(can.Bus(interface="socketcan", channel=vcan_channel))
     with (
         BusWatch(vcan_channel, "LAP_STATUS", "HB_TOOL") as watch,
-        SyncEcuClient(bus, ack_timeout=ACK_TIMEOUT_S) as client,
+        SyncEcuClient(bus, **CLIENT) as client,
         ThreadPoolExecutor(1) as pool,
     ):
         written = client.write_params(THETA)
@@ -364,6 +376,7 @@ def driven_lap(
         for frame in injected:
             can_utils_for_module.cansend(frame)
         result = lap.result()
+        heartbeat = client.health.heartbeat
         end = lap_end(watch, running)
         if end.signals["state"] != LapState.COMPLETED:
             pytest.fail(f"the lap ended {end.signals}: {result.summary()}; "
@@ -374,7 +387,9 @@ def driven_lap(
     assert result.set_id == written.set_id
     print(f"full lap: {end.timestamp - running.timestamp:.2f} s wall at time scale "
           f"{TIME_SCALE:g}; {heartbeat_gaps(watch, running)}")
-    return DrivenLap(result, capture.path, injected, running.timestamp, end.timestamp)
+    beats = tuple(b for b in watch.frames("HB_TOOL", after=running) if b.index < end.index)
+    return DrivenLap(result, capture.path, injected, running.timestamp, end.timestamp,
+                     heartbeat, beats)
 
 
 def test_a_lap_over_socketcan_scores_like_the_simulation(
@@ -463,6 +478,24 @@ def test_the_candump_capture_replays_to_the_live_cost(driven_lap: DrivenLap) -> 
     assert (replayed.stats.crc_errors, replayed.stats.rejected_frames) == (1, 2)
 
 
+def test_the_kernel_sends_the_bridges_heartbeat_with_its_e2e_counter_stepping_by_one(
+    driven_lap: DrivenLap,
+) -> None:
+    """On SocketCAN the bridge's HB_TOOL comes from the kernel's broadcast manager, cycling
+    through the 16 precomputed frames of one counter cycle; renewing its lease (every ~50 ms)
+    must neither reset nor skip the frame index, or the ECU would drop duplicates."""
+    assert driven_lap.heartbeat == "kernel-bcm"
+    beats = driven_lap.beats
+    lap_s = driven_lap.completed_at - driven_lap.running_at
+    assert len(beats) >= 0.9 * lap_s / 0.1  # one per 100 ms, the whole lap long
+    steps = [(b.signals["e2e_counter"] - a.signals["e2e_counter"]) % 16
+             for a, b in itertools.pairwise(beats)]
+    assert set(steps) == {1}, steps
+    gaps = sorted(b.timestamp - a.timestamp for a, b in itertools.pairwise(beats))
+    print(f"kernel heartbeat over a {lap_s:.1f} s lap: {len(beats)} frames, gaps max "
+          f"{gaps[-1] * 1e3:.0f} ms, median {gaps[len(gaps) // 2] * 1e3:.0f} ms")
+
+
 # -- 3. operator abort ---------------------------------------------------------------------------
 
 ABORT_AT_SAMPLE = 200
@@ -473,7 +506,7 @@ def test_an_operator_abort_mid_lap_ends_it_and_stops_the_telemetry(
 ) -> None:
     with (
         BusWatch(vcan_channel, "LAP_CMD", "LAP_STATUS", "HB_ECU", *TELEMETRY) as watch,
-        SyncEcuClient(open_bus(), ack_timeout=ACK_TIMEOUT_S) as client,
+        SyncEcuClient(open_bus(), **CLIENT) as client,
     ):
         client.write_params(THETA)
 
@@ -484,19 +517,20 @@ def test_an_operator_abort_mid_lap_ends_it_and_stops_the_telemetry(
         result = client.run_lap(on_sample=on_sample, timeout=LAP_WALL_LIMIT_S)
         abort = watch.wait_for("LAP_CMD", command=LapCommand.ABORT)
         aborted = watch.wait_for("LAP_STATUS", after=abort, state=LapState.ABORTED)
-        time.sleep(0.5)  # room for any telemetry that would still come
+        # frames of one sender arrive in order: once an HB_ECU sent after ABORTED is here, any
+        # telemetry the ECU sent before it is here too
+        later = watch.wait_for("HB_ECU", since=aborted.timestamp + 0.3)
     assert result.status == "aborted" and result.reason == "OPERATOR"
     assert abort.signals["reason"] == AbortReason.OPERATOR
     assert aborted.signals["reason"] == LapReason.OPERATOR  # echoed
     assert ABORT_AT_SAMPLE <= result.n_samples < 3000
-    # frames of one sender arrive in order: nothing after ABORTED means the stream stopped
-    assert watch.frames(*TELEMETRY, after=aborted) == []
-    assert watch.frames("HB_ECU", since=aborted.timestamp + 0.3)  # while the ECU went on
+    # nothing between ABORTED and a heartbeat 0.3 s later: the stream stopped, the ECU went on
+    assert [s for s in watch.frames(*TELEMETRY, after=aborted) if s.index < later.index] == []
     sent = [s.signals["sample_counter"] for s in watch.frames("TELEM_TRACKING", after=abort)]
     latency = aborted.timestamp - abort.timestamp
     print(f"abort: ABORTED {latency * 1e3:.1f} ms after LAP_CMD ABORT (kernel timestamps), "
           f"{len(sent)} samples in between")
-    assert latency < 0.25
+    assert latency < TIMING.tolerance(0.25)  # the ECU handles ABORT between two samples
 
 
 # -- 4. heartbeat fallback -----------------------------------------------------------------------
@@ -513,19 +547,21 @@ def test_a_killed_bridge_makes_the_ecu_abort_and_fall_back_to_its_safe_set(
             "LAP_STATUS", since=t0, state=LapState.RUNNING, timeout=CHILD_START_S
         )
         watch.wait_for("TELEM_TRACKING", after=running, sample_counter=100)
-        bridge.popen.kill()  # SIGKILL: no abort, no goodbye, the heartbeat just stops
-        bridge.popen.wait(10)
+        killed_at = time.time()
+        bridge.popen.kill()  # SIGKILL: no abort, no goodbye; its sockets close, so the
+        bridge.popen.wait(WAIT_S)  # kernel's heartbeat op goes with them
         aborted = watch.wait_for("LAP_STATUS", after=running, state=LapState.ABORTED)
         fault = watch.wait_for("ECU_FAULT", after=running,
                                fault_code=FaultCode.HEARTBEAT_LOST_FALLBACK)
         fallback = watch.wait_for("HB_ECU", after=aborted, mode=EcuMode.FALLBACK)
         beats = [b for b in watch.frames("HB_TOOL", after=running) if b.index < aborted.index]
         last_beat = beats[-1]
-        time.sleep(0.3)
-        telemetry_after = watch.frames(*TELEMETRY, after=aborted)
+        later = watch.wait_for("HB_ECU", since=fallback.timestamp + 0.3)
+        telemetry_after = [s for s in watch.frames(*TELEMETRY, after=aborted)
+                           if s.index < later.index]
 
         # the tool comes back: NORMAL again, but the safe set stays until a new write
-        with SyncEcuClient(open_bus(), ack_timeout=ACK_TIMEOUT_S) as client:
+        with SyncEcuClient(open_bus(), **CLIENT) as client:
             cleared = watch.wait_for("ECU_FAULT", after=fault, fault_active=0,
                                      fault_code=FaultCode.HEARTBEAT_LOST_FALLBACK)
             normal = watch.wait_for("HB_ECU", after=cleared, mode=EcuMode.NORMAL)
@@ -536,12 +572,64 @@ def test_a_killed_bridge_makes_the_ecu_abort_and_fall_back_to_its_safe_set(
     gap = aborted.timestamp - last_beat.timestamp
     print(f"fallback: lap ABORTED {gap * 1e3:.0f} ms after the last tool heartbeat "
           f"(timeout {HEARTBEAT_TIMEOUT_S * 1e3:.0f} ms)")
-    assert HEARTBEAT_TIMEOUT_S <= gap < HEARTBEAT_TIMEOUT_S + 0.5  # guest scheduling slack
+    # never before the timeout; after it by no more than the guest's scheduling allows
+    assert HEARTBEAT_TIMEOUT_S <= gap < HEARTBEAT_TIMEOUT_S + TIMING.tolerance(0.5)
+    assert last_beat.timestamp < killed_at + TIMING.tolerance(0.5)  # the kernel stopped too
     assert fault.signals["fault_active"] == 1 and fault.index > last_beat.index
     assert fallback.signals["active_set_id"] == 0
     assert telemetry_after == []
     assert normal.signals["active_set_id"] == 0
     assert written.attempts == 1  # a new tool process is not taken for a duplicate
+
+
+def test_a_stuck_bridge_is_beaten_for_by_the_kernel_only_for_its_lease(
+    ecu_process, open_bus, vcan_channel: str
+) -> None:
+    """The bridge's event loop blocks mid-lap (as a hung application would; a stopped process,
+    SIGSTOP, renews nothing either). Its kernel heartbeat op has a lease that only the loop
+    renews: the kernel goes on beating for LOOP_STALE_S, then stops, and the ECU falls back.
+    (In-process: a child bridge would cost minutes of imports in a loaded guest.)"""
+    block_s = LOOP_STALE_S + HEARTBEAT_TIMEOUT_S + TIMING.tolerance(1.0)
+    blocked_at: list[float] = []
+
+    def block_the_loop() -> None:
+        blocked_at.append(time.time())
+        time.sleep(block_s)  # on the event loop: nothing renews the lease meanwhile
+
+    bus = with_large_receive_buffer(open_bus())
+    with (
+        BusWatch(vcan_channel, "HB_TOOL", "LAP_STATUS", "HB_ECU", "TELEM_TRACKING") as watch,
+        SyncEcuClient(bus, ack_timeout=ACK_TIMEOUT_S) as client,  # the product's lease
+        ThreadPoolExecutor(1) as pool,
+    ):
+        assert client.health.heartbeat == "kernel-bcm"
+        client.write_params(THETA)
+        t0 = time.time()
+        lap = pool.submit(client.run_lap, timeout=LAP_WALL_LIMIT_S)
+        running = watch.wait_for("LAP_STATUS", since=t0, state=LapState.RUNNING)
+        watch.wait_for("TELEM_TRACKING", after=running, sample_counter=100)
+        client._loop.call_soon_threadsafe(block_the_loop)
+        aborted = watch.wait_for("LAP_STATUS", after=running, state=LapState.ABORTED,
+                                 timeout=WAIT_S + block_s)
+        fallback = watch.wait_for("HB_ECU", after=aborted, mode=EcuMode.FALLBACK)
+        result = lap.result()
+    assert blocked_at, "the loop never ran the blocking call"
+    after_block = [b for b in watch.frames("HB_TOOL", since=blocked_at[0])
+                   if b.index < aborted.index]
+    assert aborted.signals["reason"] == LapReason.HEARTBEAT_LOST
+    assert fallback.signals["active_set_id"] == 0
+    assert result.status == "aborted" and result.reason == "HEARTBEAT_LOST"
+    # the lease is 10 beats, renewed every ~50 ms: the kernel beats on for about 1 s ...
+    assert len(after_block) >= 3, after_block
+    beaten_for = after_block[-1].timestamp - blocked_at[0]
+    print(f"stuck bridge: {len(after_block)} kernel heartbeats in {beaten_for * 1e3:.0f} ms "
+          f"after its loop blocked (lease {LOOP_STALE_S:g} s), then the ECU aborted "
+          f"{(aborted.timestamp - after_block[-1].timestamp) * 1e3:.0f} ms after the last")
+    # ... and no longer (nothing in the process stopped it: the lease ran out in the kernel)
+    assert beaten_for < LOOP_STALE_S + TIMING.tolerance(0.5)
+    steps = {(b.signals["e2e_counter"] - a.signals["e2e_counter"]) % 16
+             for a, b in itertools.pairwise(after_block)}
+    assert steps == {1}
 
 
 # -- 5. loss detection -----------------------------------------------------------------------------
@@ -575,7 +663,7 @@ def test_frames_lost_on_the_bus_make_the_lap_invalid_with_the_losses_counted(
                        f"{HEARTBEAT_TIMEOUT_S:g}")
     ecu.wait_for_line(r"^faulty ecu ready$", timeout=CHILD_START_S)
     bus = with_large_receive_buffer(open_bus())
-    with SyncEcuClient(bus, ack_timeout=ACK_TIMEOUT_S) as client:
+    with SyncEcuClient(bus, **CLIENT) as client:
         client.write_params(THETA)
         result = client.run_lap(timeout=LAP_WALL_LIMIT_S)
     assert ecu.stop() == 0, ecu.output

@@ -12,7 +12,10 @@ import json
 import time
 
 import can
+from guest_timing import guest_timing
 
+#: how long a frame that must come may take (a hang guard, from the guest's measured timing)
+RECV_S = guest_timing().hang_guard(5.0)
 REQUEST_ID = 0x100
 REPLY_ID = 0x101
 
@@ -49,7 +52,7 @@ def test_two_processes_exchange_frames_with_increasing_kernel_timestamps(
         payload = i.to_bytes(2, "big") + bytes([0xA5, i % 256])
         sent_at.append(time.time())
         bus.send(can.Message(arbitration_id=REQUEST_ID, data=payload, is_extended_id=False))
-        reply = bus.recv(timeout=10)
+        reply = bus.recv(timeout=RECV_S)
         received_at = time.time()
         assert reply is not None, f"no reply to request {i}:\n{child.output}"
         assert reply.arbitration_id == REPLY_ID
@@ -92,7 +95,7 @@ def test_kernel_receive_filters_pass_only_matching_frames(open_bus) -> None:
 
     received: list[tuple[int, bool, int]] = []
     while not received or received[-1][2] != len(frames) - 1:
-        message = receiver.recv(timeout=10)
+        message = receiver.recv(timeout=RECV_S)
         assert message is not None, f"filtered receiver got only {received}"
         received.append((message.arbitration_id, message.is_extended_id, message.data[0]))
     assert receiver.recv(timeout=0.2) is None
@@ -105,7 +108,7 @@ def test_a_bus_hears_its_own_frames_only_when_asked(open_bus) -> None:
     quiet.send(can.Message(arbitration_id=0x321, data=b"\x01", is_extended_id=False))
     echoing.send(can.Message(arbitration_id=0x322, data=b"\x02", is_extended_id=False))
 
-    heard_by_echoing = [echoing.recv(timeout=10) for _ in range(2)]
+    heard_by_echoing = [echoing.recv(timeout=RECV_S) for _ in range(2)]
     # On vcan every frame is sent on this host, so the kernel flags all of them as local
     # (MSG_DONTROUTE) and python-can reports is_rx=False even for another socket's frame:
     # is_rx cannot tell the ECU's frames from the bridge's own here; use ids.
@@ -113,7 +116,7 @@ def test_a_bus_hears_its_own_frames_only_when_asked(open_bus) -> None:
         (0x321, False),
         (0x322, False),
     ]
-    heard_by_quiet = quiet.recv(timeout=10)
+    heard_by_quiet = quiet.recv(timeout=RECV_S)
     assert heard_by_quiet is not None and heard_by_quiet.arbitration_id == 0x322
     assert quiet.recv(timeout=0.2) is None  # its own 0x321 never comes back
 
@@ -123,7 +126,7 @@ def test_frames_from_cansend_reach_python_can(open_bus, can_utils, vcan_channel:
     for frame in ("123#DEADBEEF", "1F334455#1122334455667788", "7FF#", "123#R"):
         can_utils.cansend(frame)
 
-    received = [bus.recv(timeout=10) for _ in range(4)]
+    received = [bus.recv(timeout=RECV_S) for _ in range(4)]
     assert None not in received
     assert [
         (m.arbitration_id, m.is_extended_id, m.is_remote_frame, bytes(m.data), m.dlc, m.channel)
