@@ -19,7 +19,8 @@ import can
 import numpy as np
 import pytest
 
-from dbc import AbortReason, Codec, LapState, NackReason, quantise
+from dbc import AbortReason, Codec, LapCommand, LapReason, LapState, NackReason, quantise
+from dbc.lap_contract import FAIL_E_Y
 from dbc.theta import to_normalised, to_physical
 from hil_bridge.client import (
     AckTimeout,
@@ -311,13 +312,35 @@ async def test_a_stuck_event_loop_stops_the_heartbeat_and_the_ecu_falls_back():
 
 async def test_the_bridge_fails_and_aborts_a_lap_beyond_3_m_the_ecu_does_not_report():
     """An ECU whose own deviation limit is off (here: the SimEcu's set to 100 m) keeps driving;
-    the bridge sees |e_y| > 3 m in the telemetry, fails the lap and aborts it itself."""
-    async with connected(sniff=True, setup=LapSetup(fail_e_y=100.0)) as (client, car, sniffer):
+    the bridge sees |e_y| > 3 m in the telemetry, fails the lap and aborts it itself.
+
+    Paced at 10x real time: after the failing sample (k ~ 1250) the lap would go on for
+    thousands of samples, seconds of wall time, far beyond the bridge's FAILURE_GRACE_S, so
+    only the bridge's ABORT can end it (at time scale 0 a fast machine could finish the lap
+    before the grace runs out, and the test would no longer be about the bridge's abort)."""
+    setup = LapSetup(fail_e_y=100.0)
+    async with connected(time_scale=10.0, sniff=True, setup=setup) as (client, car, sniffer):
         await client.write_params(FAILING)
         result = await client.run_lap()
         await asyncio.sleep(0.05)
-    assert result.status == "failed" and "bridge" in result.reason
-    assert result.cost is None and result.max_abs_e_y > 3.0
-    reasons = [m.data[3] for _, m in sniffer.ids(0x100) if (m.data[1] >> 4) == 3]
-    assert reasons == [int(AbortReason.TOOL_SAFETY)]
+    assert result.status == "failed" and "bridge" in result.reason, result.reason
+    assert result.cost is None and result.e_y_rms is None  # no J for the model
+    assert result.max_abs_e_y > FAIL_E_Y
+    k_fail = int(result.k[np.flatnonzero(np.abs(result.e_y) > FAIL_E_Y)[0]])
+    # the ECU really did not stop at 3 m: it streamed samples beyond the failing one
+    assert car.ecu.stats.last_lap_samples > k_fail + 1
+    # what was on the bus, in order, decoded by an independent codec
+    codec = Codec()
+    seen = [(m, d) for _, m in sniffer.frames if (d := codec.decode(m)) is not None]
+    failing_at = next(i for i, (_, (name, sig)) in enumerate(seen)
+                      if name == "TELEM_TRACKING" and abs(sig["e_y"]) > FAIL_E_Y)
+    aborts = [(i, sig) for i, (_, (name, sig)) in enumerate(seen)
+              if name == "LAP_CMD" and sig["command"] == LapCommand.ABORT]
+    assert [sig["reason"] for _, sig in aborts] == [int(AbortReason.TOOL_SAFETY)]
+    assert aborts[0][0] > failing_at  # the bridge aborted after it saw the deviation
+    ends = [sig for _, (name, sig) in seen
+            if name == "LAP_STATUS" and sig["state"] in (LapState.COMPLETED, LapState.FAILED,
+                                                          LapState.ABORTED)]
+    assert ends and {sig["state"] for sig in ends} == {LapState.ABORTED}  # never FAILED
+    assert ends[0]["reason"] == LapReason.TOOL_SAFETY  # the ECU echoed the bridge's reason
     assert car.ecu.state == LapState.ABORTED  # the ECU obeyed the bridge's abort
