@@ -432,7 +432,9 @@ def _cantools_decode(capture: Path) -> dict[str, dict[int, dict[str, float]]]:
     with capture.open() as stdin:
         out = subprocess.run(
             [str(cantools_cli), "decode", "--single-line", str(dbc_path())],
-            stdin=stdin, capture_output=True, text=True, timeout=180, check=True,
+            stdin=stdin, capture_output=True, text=True, check=True,
+            # a Python start-up (cantools' imports) plus decoding ~11,000 lines
+            timeout=CHILD_START_S + TIMING.hang_guard(60.0),
         ).stdout
     decoded: dict[str, dict[int, dict[str, float]]] = {name: {} for name in TELEMETRY}
     pattern = re.compile(r" :: (TELEM_\w+)\((.*)\)$")

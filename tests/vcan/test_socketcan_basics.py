@@ -24,14 +24,15 @@ REPLY_ID = 0x101
 ECHO_CHILD = r"""
 import json, sys, can
 channel, request_id, reply_id, count = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4])
+wait_s = float(sys.argv[5])
 only_requests = [{"can_id": request_id, "can_mask": 0x7FF, "extended": False}]
 with can.Bus(interface="socketcan", channel=channel, can_filters=only_requests) as bus:
     print("ready", flush=True)
     stamps = []
     for _ in range(count):
-        request = bus.recv(timeout=30)
+        request = bus.recv(timeout=wait_s)
         if request is None:
-            sys.exit("echo child: no request within 30 s")
+            sys.exit(f"echo child: no request within {wait_s:g} s")
         stamps.append(request.timestamp)
         bus.send(can.Message(arbitration_id=reply_id, data=request.data, is_extended_id=False))
     print("stamps " + json.dumps(stamps), flush=True)
@@ -43,7 +44,8 @@ def test_two_processes_exchange_frames_with_increasing_kernel_timestamps(
 ) -> None:
     count = 50
     bus = open_bus(can_filters=[{"can_id": REPLY_ID, "can_mask": 0x7FF, "extended": False}])
-    child = spawn_python("-c", ECHO_CHILD, vcan_channel, str(REQUEST_ID), str(REPLY_ID), str(count))
+    child = spawn_python("-c", ECHO_CHILD, vcan_channel, str(REQUEST_ID), str(REPLY_ID), str(count),
+                         f"{RECV_S:g}")
     child.wait_for_line(r"^ready$")
 
     sent_at: list[float] = []
