@@ -143,6 +143,8 @@ def run_durability(*, kills: int = 50, laps: int = 6, seed: int = 0, workdir: Pa
         "lost_detail": lost,
         "duplicated": extra,
         "final_outcomes_ok": final.returncode == 0 and outcomes == laps and baselines_ok,
+        "final_run_exit": final.returncode,
+        "final_run_stderr_tail": final.stderr.strip().splitlines()[-3:],
         "final_proposal_outcomes": outcomes,
         "laps": laps,
         "trials_in_session": len(trials),
