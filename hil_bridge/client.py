@@ -454,14 +454,28 @@ class EcuClient:
                 msg = inbox.popleft()
             except IndexError:
                 return
-            try:
-                self._on_frame(msg)
-            except Exception as exc:  # noqa: BLE001 - a handler bug must not stop reception
-                self._handler_errors += 1
-                self._last_error = f"frame handler: {exc!r}"
+            self._handle(msg)
         if inbox and not self._drain_scheduled:
             self._drain_scheduled = True
             asyncio.get_running_loop().call_soon(self._drain)
+
+    def _catch_up(self) -> None:
+        """Loop: handle every frame that had arrived by now, before a deadline is judged.
+
+        After the loop stalled (a GC pause, a descheduled process), the watch may run before the
+        scheduled drain; judged on stale stamps, a lap whose frames sit in the inbox would look
+        "silent". Bounded by the backlog at the call: frames arriving meanwhile wait their turn.
+        """
+        inbox = self._inbox
+        for _ in range(len(inbox)):
+            self._handle(inbox.popleft())
+
+    def _handle(self, msg: can.Message) -> None:
+        try:
+            self._on_frame(msg)
+        except Exception as exc:  # noqa: BLE001 - a handler bug must not stop reception
+            self._handler_errors += 1
+            self._last_error = f"frame handler: {exc!r}"
 
     def _on_frame(self, msg: can.Message) -> None:
         now = time.monotonic()
@@ -757,6 +771,9 @@ class EcuClient:
         self._send_command(LapCommand.ARM, lap.set_id)
         while not lap.armed.done() and not lap.end.done():
             await asyncio.wait({lap.armed, lap.end}, timeout=_WATCH_PERIOD_S)
+            self._catch_up()
+            if lap.armed.done() or lap.end.done():
+                break
             now = time.monotonic()
             if lap.refusal and now - lap.refusal_at > ARM_REFUSAL_WAIT_S:
                 return _End("error", f"ECU refused to arm: {lap.refusal}")
@@ -772,25 +789,29 @@ class EcuClient:
         self._event(EventKind.LAP_START, {"set_id": lap.set_id})
         while not lap.end.done():
             await asyncio.wait({lap.end}, timeout=_WATCH_PERIOD_S)
+            self._catch_up()
             if lap.end.done():
                 break
-            now = time.monotonic()
-            self._check_abort(lap, now)
-            if lap.failure_deadline is not None and now > lap.failure_deadline:
-                self._safe_abort(AbortReason.TOOL_SAFETY)
-                k, e_y = lap.recorder.failure or (-1, float("nan"))
-                lap.finish(_End(
-                    "failed", f"DEVIATION_LIMIT (bridge: |e_y| = {abs(e_y):.3f} m at k = {k}; "
-                    "no FAILED status from the ECU, lap aborted)",
-                    (k + 1) * lap.recorder.dt,
-                ))
-            elif now - lap.last_rx > ECU_SILENCE_S:
-                self._safe_abort(AbortReason.TOOL_ERROR)
-                lap.finish(_End("error", f"ECU silent for more than {ECU_SILENCE_S:g} s"))
-            elif timeout is not None and now - t_start > timeout:
-                self._safe_abort(AbortReason.TOOL_ERROR)
-                lap.finish(_End("timeout", f"lap not finished within {timeout:g} s"))
+            self._judge(lap, time.monotonic(), t_start, timeout)
         return lap.end.result()
+
+    def _judge(self, lap: _LapRun, now: float, t_start: float, timeout: float | None) -> None:
+        """The running lap's deadlines: bridge-seen failure, ECU silence, the wall timeout."""
+        self._check_abort(lap, now)
+        if lap.failure_deadline is not None and now > lap.failure_deadline:
+            self._safe_abort(AbortReason.TOOL_SAFETY)
+            k, e_y = lap.recorder.failure or (-1, float("nan"))
+            lap.finish(_End(
+                "failed", f"DEVIATION_LIMIT (bridge: |e_y| = {abs(e_y):.3f} m at k = {k}; "
+                "no FAILED status from the ECU, lap aborted)",
+                (k + 1) * lap.recorder.dt,
+            ))
+        elif now - lap.last_rx > ECU_SILENCE_S:
+            self._safe_abort(AbortReason.TOOL_ERROR)
+            lap.finish(_End("error", f"ECU silent for more than {ECU_SILENCE_S:g} s"))
+        elif timeout is not None and now - t_start > timeout:
+            self._safe_abort(AbortReason.TOOL_ERROR)
+            lap.finish(_End("timeout", f"lap not finished within {timeout:g} s"))
 
     @staticmethod
     def _check_abort(lap: _LapRun, now: float) -> None:

@@ -344,3 +344,34 @@ async def test_the_bridge_fails_and_aborts_a_lap_beyond_3_m_the_ecu_does_not_rep
     assert ends and {sig["state"] for sig in ends} == {LapState.ABORTED}  # never FAILED
     assert ends[0]["reason"] == LapReason.TOOL_SAFETY  # the ECU echoed the bridge's reason
     assert car.ecu.state == LapState.ABORTED  # the ECU obeyed the bridge's abort
+
+
+async def test_a_stalled_watch_handles_what_arrived_before_it_judges_silence(monkeypatch):
+    """The process stalls 1.3 s mid-lap (> ECU_SILENCE_S) and the watch is the first thing to run
+    afterwards — the order the event loop may pick after a stall. The frames that arrived during
+    the stall sit in the inbox: the lap is alive, and must not end as "ECU silent".
+
+    (CI saw it in the VM: a blocked loop's lap ended "error" instead of the ECU's ABORTED,
+    whose status frame was waiting in the inbox.)"""
+    import hil_bridge.client as client_module
+
+    real_wait = client_module.asyncio.wait
+    stall = {"armed": False, "done": False}
+
+    async def wait_then_stall(*args, **kwargs):
+        result = await real_wait(*args, **kwargs)
+        if stall["armed"] and not stall["done"]:
+            stall["done"] = True
+            time.sleep(1.3)  # the watch's own step stalls: no drain runs before it judges
+        return result
+
+    def on_sample(sample) -> None:
+        if sample.k == 100:
+            stall["armed"] = True
+
+    monkeypatch.setattr(client_module.asyncio, "wait", wait_then_stall)
+    async with connected(time_scale=10.0, heartbeat_timeout=2.5) as (client, _, _):
+        await client.write_params(GOOD)
+        result = await client.run_lap(on_sample=on_sample)
+    assert stall["done"], "the watch never stalled"
+    assert result.status == "completed", result.reason

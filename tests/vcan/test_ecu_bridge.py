@@ -655,7 +655,7 @@ def test_a_stuck_bridge_is_beaten_for_by_the_kernel_only_for_its_lease(
                    if b.index < aborted.index]
     assert aborted.signals["reason"] == LapReason.HEARTBEAT_LOST
     assert fallback.signals["active_set_id"] == 0
-    assert result.status == "aborted" and result.reason == "HEARTBEAT_LOST"
+    assert (result.status, result.reason) == ("aborted", "HEARTBEAT_LOST"), result.reason
     # the lease is 10 beats, renewed every ~50 ms: the kernel beats on for about 1 s ...
     assert len(after_block) >= 3, after_block
     beaten_for = after_block[-1].timestamp - blocked_at[0]
