@@ -3,8 +3,11 @@ the low nibble of byte 1.
 
 The CRC (polynomial 0x2F, init 0xFF, xor-out 0xFF) runs over bytes 1..DLC-1 followed by the
 message's data id (one byte, DBC attribute ``E2E_DataID``; profile 2's DataIDList holds this same
-id for all 16 counter values). It is computed by cantools' ``cantools.autosar`` profile-2 helper,
-so any cantools user can verify our frames. The data ids per message are:
+id for all 16 counter values) — exactly what cantools' ``cantools.autosar`` profile-2 helper
+computes, so any cantools user can verify our frames (``tests/test_dbc.py`` checks the two agree).
+It is computed here from a 256-entry table: the helper's bit-by-bit loop in pure Python was a
+third of the simulated ECU's time holding the GIL, which the console's UI thread then waited for.
+The data ids per message are:
 
 ==============  =========  ============
 message         CAN id     E2E data id
@@ -30,17 +33,32 @@ from __future__ import annotations
 
 import enum
 
-from cantools.autosar.end_to_end import compute_profile2_crc
-
 from dbc.database import COUNTER_MODULO
+
+_POLY, _INIT, _XOR_OUT = 0x2F, 0xFF, 0xFF  # CRC-8H2F (AUTOSAR), not reflected
+
+
+def _table() -> tuple[int, ...]:
+    out = []
+    for byte in range(256):
+        reg = byte
+        for _ in range(8):
+            reg = ((reg << 1) ^ _POLY) & 0xFF if reg & 0x80 else (reg << 1) & 0xFF
+        out.append(reg)
+    return tuple(out)
+
+
+_TABLE = _table()
 
 
 def crc(payload: bytes | bytearray, data_id: int) -> int:
     """The E2E CRC of a frame payload (byte 0 is ignored: it is where the CRC goes)."""
-    value = compute_profile2_crc(bytes(payload), data_id)
-    if value is None:
+    if len(payload) < 2:
         raise ValueError("an E2E-protected frame needs at least 2 bytes")
-    return value
+    table, reg = _TABLE, _INIT
+    for byte in payload[1:]:
+        reg = table[reg ^ byte]
+    return table[reg ^ (data_id & 0xFF)] ^ _XOR_OUT
 
 
 def protect(payload: bytes | bytearray, data_id: int) -> bytes:

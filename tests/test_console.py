@@ -242,7 +242,9 @@ async def test_snapshot_of_the_main_screen_mid_lap(session_path: Path) -> None:
 
 
 async def test_abort_reaches_the_bus_within_20_ms_of_the_key(session_path: Path) -> None:
-    app = ConsoleApp(session_path, time_scale=FAST / 3, car_options=RELAXED_CAR)
+    """At real time: the embedded car shares this process's GIL, and paced faster it holds the
+    GIL more than a car on the track ever could (at 5x, the key waited 0.2-0.4 s behind it)."""
+    app = ConsoleApp(session_path, time_scale=1.0, car_options=RELAXED_CAR)
     lap_cmd = load_database().get_message_by_name("LAP_CMD")
     async with app.run_test(size=SIZE) as pilot:
         await connected(pilot, app)

@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from dbc import e2e
@@ -58,6 +59,19 @@ def test_all_frames_are_classic_can_with_e2e_header():
         ids.add(data_id(msg))
     assert len(ids) == len(db.messages), "E2E data ids must be unique per message"
     assert 0 not in ids
+
+
+def test_e2e_crc_equals_cantools_profile2_helper():
+    """Our table CRC is the AUTOSAR profile-2 CRC any cantools user computes."""
+    from cantools.autosar.end_to_end import compute_profile2_crc
+
+    rng = np.random.default_rng(0)
+    for _ in range(2000):
+        payload = bytes(rng.integers(0, 256, int(rng.integers(2, 9))).tolist())
+        data_id_ = int(rng.integers(0, 256))
+        assert e2e.crc(payload, data_id_) == compute_profile2_crc(payload, data_id_)
+    with pytest.raises(ValueError):
+        e2e.crc(b"\x00", 17)
 
 
 def test_data_id_table_in_e2e_docstring_matches_dbc():
