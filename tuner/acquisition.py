@@ -6,6 +6,9 @@
   Costs are minimised: BoTorch's ``maximize=False`` keeps original units and signs throughout.
 - IPV: BoTorch's ``qNegIntegratedPosteriorVariance`` over a fixed scrambled-Sobol set of
   integration points, for learning the cost globally at the start of stage 1.
+- Failure-aware LogEI (stage 2): LogEI of J plus log P(complete) from a feasibility model (see
+  :mod:`tuner.feasibility`), with a steep penalty below ``p_min`` — a constrained LogEI that
+  also keeps proposals out of regions the data say fail.
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ from botorch.models.model import Model
 from botorch.optim import optimize_acqf
 from botorch.utils.sampling import draw_sobol_samples, manual_seed
 from torch import Tensor
+from torch.special import log_ndtr
 
 IMPROVEMENT_KINDS = ("logei", "ei")
 DEFAULT_RAW_SAMPLES = 256
@@ -79,6 +83,49 @@ def posterior_mean_acquisition(model: Model) -> PosteriorMean:
     return PosteriorMean(model, maximize=False)
 
 
+#: Slope of the penalty on log P(complete) below log p_min: a proposal at P = p_min/e loses 50
+#: nats, more than any LogEI difference, so the maximiser stays where P ≥ p_min whenever it can,
+#: and goes where P is largest when no point reaches p_min.
+P_MIN_PENALTY = 50.0
+
+
+class FailureAware(AcquisitionFunction):
+    """``base(X)`` + log P(complete) − penalty·max(0, log p_min − log P(complete)).
+
+    With LogEI as ``base`` this is failure-aware LogEI. ``feasibility`` is a model of
+    g = log(limit usage) (a lap completes where g < 0), so P(complete) = Φ(−μ_g/σ_g). Where the
+    feasibility model is sure a lap completes, log P ≈ 0 and this is ``base`` itself.
+    ``weigh=False`` keeps only the p_min constraint (for a base not in log units, e.g. the
+    LF-only first proposal's posterior mean).
+    """
+
+    def __init__(self, base: AcquisitionFunction, feasibility: Model, p_min: float,
+                 weigh: bool = True) -> None:
+        super().__init__(model=base.model)
+        self.base, self.feasibility, self.weigh = base, feasibility, weigh
+        self.log_p_min = float(np.log(p_min))
+
+    def log_p_complete(self, X: Tensor) -> Tensor:
+        post = self.feasibility.posterior(X)
+        mean = post.mean.squeeze(-1).squeeze(-1)
+        std = post.variance.clamp_min(1e-12).sqrt().squeeze(-1).squeeze(-1)
+        return log_ndtr(-mean / std)
+
+    def forward(self, X: Tensor) -> Tensor:
+        log_p = self.log_p_complete(X)
+        shortfall = torch.clamp(self.log_p_min - log_p, min=0.0)
+        value = self.base(X) - P_MIN_PENALTY * shortfall
+        return value + log_p if self.weigh else value
+
+
+def p_complete(feasibility: Model, theta: np.ndarray) -> float:
+    """P(complete) at one θ under a feasibility model of g = log(limit usage)."""
+    with torch.no_grad():
+        post = feasibility.posterior(torch.as_tensor(theta, dtype=torch.float64).reshape(1, -1))
+        z = -post.mean.squeeze() / post.variance.clamp_min(1e-12).sqrt().squeeze()
+        return float(torch.special.ndtr(z))
+
+
 def unit_bounds(d: int) -> Tensor:
     return torch.stack([torch.zeros(d), torch.ones(d)]).to(torch.float64)
 
@@ -90,19 +137,33 @@ def optimize_acquisition(
     seed: int | None = None,
     raw_samples: int = DEFAULT_RAW_SAMPLES,
     num_restarts: int = DEFAULT_RESTARTS,
+    bounds: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float]:
-    """Maximise ``acqf`` over [0,1]^d (q = 1): returns (x [d], acquisition value).
+    """Maximise ``acqf`` over [0,1]^d, or over the box ``bounds`` [2, d] inside it (the
+    operator's envelope): returns (x [d], acquisition value) for q = 1.
 
     Multi-start L-BFGS-B from the best of ``raw_samples`` random points (BoTorch's
     ``optimize_acqf``). The random initialisation is seeded, so a fixed seed gives a fixed x.
     """
+    box = unit_bounds(d) if bounds is None else search_bounds(bounds, d)
     with manual_seed(0 if seed is None else int(seed)):
         x, value = optimize_acqf(
             acqf,
-            bounds=unit_bounds(d),
+            bounds=box,
             q=1,
             num_restarts=num_restarts,
             raw_samples=raw_samples,
         )
-    theta = x.detach().squeeze(0).clamp(0.0, 1.0).numpy().astype(np.float64)
+    theta = x.detach().squeeze(0)
+    theta = torch.minimum(torch.maximum(theta, box[0]), box[1]).numpy().astype(np.float64)
     return theta, float(value)
+
+
+def search_bounds(bounds: np.ndarray, d: int) -> Tensor:
+    """A search box [2, d] inside [0,1]^d as a tensor; ValueError if it is not one."""
+    b = np.asarray(bounds, dtype=np.float64)
+    if b.shape != (2, d) or not np.all(np.isfinite(b)):
+        raise ValueError(f"search bounds must be a finite [2, {d}] array (lower, upper)")
+    if np.any(b[0] < 0.0) or np.any(b[1] > 1.0) or np.any(b[0] > b[1]):
+        raise ValueError("search bounds must satisfy 0 ≤ lower ≤ upper ≤ 1 in every θ")
+    return torch.as_tensor(b)

@@ -46,6 +46,7 @@ class Proposal:
     kind: str
     fit_seconds: float
     acq_seconds: float
+    p_complete: float | None = None  # P(lap completes) by the feasibility model (failure-aware)
 
     def __post_init__(self) -> None:
         # plain Python / numpy values only: no tensor may ride along into a pickle
@@ -55,3 +56,4 @@ class Proposal:
         self.rho = None if self.rho is None else float(self.rho)
         self.kind = str(self.kind)
         self.fit_seconds, self.acq_seconds = float(self.fit_seconds), float(self.acq_seconds)
+        self.p_complete = None if self.p_complete is None else float(self.p_complete)

@@ -4,46 +4,77 @@ Protocol (per LF study): the LF data set is stage 1 on the *perturbed* simulatio
 by the caller), the HF objective is the *nominal* simulation, J* its dense-search optimum. Each
 trial draws ``n_init`` uniformly random initial HF points (seeded by the trial number) shared by
 every method; then each method proposes and evaluates until ``n_hf`` HF evaluations (initial points
-included) — AR1GP-BO and NARGP-BO on LF + HF data, SFGP-BO on HF data only. Simple regret after q
-evaluations = (best HF cost among the first q) − J*. The tuner only sees objectives as functions.
+included) — AR1GP-BO and NARGP-BO on LF + HF data, SFGP-BO on HF data only, and ``ar1_fa`` /
+``ar1_fa_c``: AR1GP-BO with failure-aware proposals (:mod:`tuner.feasibility`; they need the LF
+set's peak |e_y|), J modelled with the fixed failure cost / on completed laps only.
+Simple regret after q evaluations = (best HF cost among the first q) − J*; the failed HF laps of
+each trial's proposals (the shared initial points not counted) are reported too. The tuner only
+sees objectives as functions: ``hf_lap(θ [n, d])`` returns {"cost", "completed", "max_abs_e_y"}.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
-METHODS = ("ar1", "nargp", "sfgp")
-LABELS = {"ar1": "AR1GP-BO", "nargp": "NARGP-BO", "sfgp": "SFGP-BO"}
+METHODS = ("ar1", "nargp", "sfgp", "ar1_fa", "ar1_fa_c")
+LABELS = {"ar1": "AR1GP-BO", "nargp": "NARGP-BO", "sfgp": "SFGP-BO",
+          "ar1_fa": "AR1GP-BO failure-aware", "ar1_fa_c": "AR1GP-BO failure-aware, J on completed"}
+#: The failure-aware methods and how each models J (see ``tuner.propose``).
+FAILURE_AWARE = {"ar1_fa": "fixed", "ar1_fa_c": "completed"}
+HfLap = Callable[[np.ndarray], dict[str, np.ndarray]]
+
+
+class Trial(NamedTuple):
+    X: np.ndarray
+    Y: np.ndarray
+    completed: np.ndarray
+    seconds: list[float]
 
 
 def bo_trial(
-    kind: str,
-    hf_cost: Callable[[np.ndarray], np.ndarray],
+    method: str,
+    hf_lap: HfLap,
     X_lf: np.ndarray,
     Y_lf: np.ndarray,
     X_init: np.ndarray,
     n_hf: int,
     seed: int,
     prior: str = "auto",
-) -> tuple[np.ndarray, np.ndarray, list[float]]:
+    G_lf: np.ndarray | None = None,
+    fail_e_y: float = 3.0,
+) -> Trial:
     """One BO run: the initial HF points, then proposals until n_hf HF evaluations."""
+    from tuner.feasibility import feasibility_target
     from tuner.propose import propose_next
 
+    aware = method in FAILURE_AWARE
+    if aware and G_lf is None:
+        raise ValueError(f"{method} needs the LF set's feasibility targets (G_lf)")
+    kind = "ar1" if aware else method
+
+    def lap(theta: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        out = hf_lap(theta)
+        done = np.asarray(out["completed"], dtype=bool)
+        return (np.asarray(out["cost"], dtype=float), done,
+                feasibility_target(out["max_abs_e_y"], done, fail_e_y))
+
     X = np.array(X_init, dtype=float)
-    Y = np.asarray(hf_cost(X), dtype=float)
+    Y, done, G = lap(X)
     seconds: list[float] = []
     while len(Y) < n_hf:
         t0 = time.perf_counter()
+        fa = {"G_lf": G_lf, "G_hf": G, "j_data": FAILURE_AWARE[method]} if aware else {}
         p = propose_next(X_lf, Y_lf, X, Y, kind=kind, seed=seed * 1000 + len(Y),
-                         prior=prior)
+                         prior=prior, **fa)
         seconds.append(time.perf_counter() - t0)
+        y, d, g = lap(p.theta[None, :])
         X = np.vstack([X, p.theta[None, :]])
-        Y = np.append(Y, float(hf_cost(p.theta[None, :])[0]))
-    return X, Y, seconds
+        Y, done, G = np.append(Y, y), np.append(done, d), np.append(G, g)
+    return Trial(X, Y, done, seconds)
 
 
 def simple_regret(Y: np.ndarray, j_star: float) -> list[float]:
@@ -51,7 +82,7 @@ def simple_regret(Y: np.ndarray, j_star: float) -> list[float]:
 
 
 def regret_study(
-    hf_cost: Callable[[np.ndarray], np.ndarray],
+    hf_lap: HfLap,
     X_lf: np.ndarray,
     Y_lf: np.ndarray,
     j_star: float,
@@ -63,31 +94,37 @@ def regret_study(
     seed: int = 0,
     progress: Callable[[str], None] | None = None,
     prior: str = "auto",
+    G_lf: np.ndarray | None = None,
+    fail_e_y: float = 3.0,
 ) -> dict[str, Any]:
-    """{method: [[regret after 1..n_hf] per trial]} plus timing, for one LF data set."""
+    """{method: [[regret after 1..n_hf] per trial]} plus timing and failed proposals, for one LF
+    data set."""
     from tuner.bench import single_threaded
 
     with single_threaded():
-        return _regret_study(hf_cost, X_lf, Y_lf, j_star, methods, trials, n_init, n_hf, seed,
-                             progress, prior)
+        return _regret_study(hf_lap, X_lf, Y_lf, j_star, methods, trials, n_init, n_hf, seed,
+                             progress, prior, G_lf, fail_e_y)
 
 
-def _regret_study(hf_cost, X_lf, Y_lf, j_star, methods, trials, n_init, n_hf, seed, progress,
-                  prior) -> dict[str, Any]:
+def _regret_study(hf_lap, X_lf, Y_lf, j_star, methods, trials, n_init, n_hf, seed, progress,
+                  prior, G_lf, fail_e_y) -> dict[str, Any]:
     d = X_lf.shape[1]
     out: dict[str, Any] = {m: [] for m in methods}
     timing: dict[str, list[float]] = {m: [] for m in methods}
+    failures: dict[str, list[int]] = {m: [] for m in methods}
     for t in range(trials):
         X_init = np.random.default_rng(seed + t).random((n_init, d))
         for m in methods:
-            _, Y, secs = bo_trial(m, hf_cost, X_lf, Y_lf, X_init, n_hf, seed + t, prior)
-            out[m].append(simple_regret(Y, j_star))
-            timing[m].extend(secs)
+            tr = bo_trial(m, hf_lap, X_lf, Y_lf, X_init, n_hf, seed + t, prior, G_lf, fail_e_y)
+            out[m].append(simple_regret(tr.Y, j_star))
+            timing[m].extend(tr.seconds)
+            failures[m].append(int(np.sum(~tr.completed[n_init:])))
             if progress:
-                progress(f"trial {t + 1}/{trials} {LABELS.get(m, m)}: best J {Y.min():.4f}, "
-                         f"regret {Y.min() - j_star:.2e}")
+                progress(f"trial {t + 1}/{trials} {LABELS.get(m, m)}: best J {tr.Y.min():.4f}, "
+                         f"regret {tr.Y.min() - j_star:.2e}, failed {failures[m][-1]}")
     out["_proposal_seconds_median"] = {m: float(np.median(v)) if v else None
                                        for m, v in timing.items()}
+    out["_failures"] = failures
     return out
 
 

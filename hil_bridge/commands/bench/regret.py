@@ -78,8 +78,10 @@ def _names(text: str, what: str) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     from hil_bridge.cliargs import check_scenario
-    from hil_bridge.sim_objective import sim_cost
+    from dbc.lap_contract import FAIL_E_Y
+    from hil_bridge.sim_objective import sim_objective
     from tuner.bench.regret import LABELS, METHODS, regret_study, summarise
+    from tuner.feasibility import feasibility_target
 
     if args.fig7 and args.out is None:
         args.default_out = "regret_d.json"
@@ -99,38 +101,54 @@ def run(args: argparse.Namespace) -> int:
             print(f"wrote {png}", file=sys.stderr)
         return 0
     j_star = nominal_optimum()
-    hf = sim_cost("nominal")
+    hf = sim_objective("nominal")
     result: dict = {}
     shared_sfgp = None  # SFGP ignores LF data: one run serves every study
     timing: dict = {}
+    failures: dict = {}
     for s in studies:
         lf = lf_dataset(s, args.seed)
         todo = [m for m in methods if not (m == "sfgp" and shared_sfgp is not None)]
         print(f"[regret] {s}: {', '.join(LABELS[m] for m in todo)} × {args.trials} trials",
               file=sys.stderr, flush=True)
+        G_lf = None
+        if any(m.startswith("ar1_fa") for m in todo):
+            if "max_abs_e_y" not in lf.terms:
+                raise UserError(f"failure-aware methods: the LF set of {s} has no max_abs_e_y "
+                                "(re-run stage 1)")
+            G_lf = feasibility_target(lf.terms["max_abs_e_y"], lf.completed, FAIL_E_Y)
         res = regret_study(hf, lf.theta, lf.cost, j_star, methods=todo, trials=args.trials,
                            n_init=args.n_init, n_hf=args.n_hf, seed=args.seed,
                            progress=lambda msg: print("  " + msg, file=sys.stderr, flush=True),
-                           prior=args.prior)
+                           prior=args.prior, G_lf=G_lf, fail_e_y=FAIL_E_Y)
+        failed = res.pop("_failures")
         if "sfgp" in methods:
-            shared_sfgp = res["sfgp"] if shared_sfgp is None else shared_sfgp
-            res["sfgp"] = shared_sfgp
+            shared_sfgp = ((res["sfgp"], failed["sfgp"]) if shared_sfgp is None
+                           else shared_sfgp)
+            res["sfgp"], failed["sfgp"] = shared_sfgp
         timing[s] = res.pop("_proposal_seconds_median")
         result[s] = res
+        failures[s] = failed
     meta = {"j_star_nominal": j_star, "proposal_seconds_median": timing, "trials": args.trials,
             "n_init": args.n_init, "n_hf": args.n_hf, "seed": args.seed, "prior": args.prior,
             "summary": {s: summarise(r) for s, r in result.items()},
             "command": "hil-tune bench regret" + (" --fig7" if args.fig7 else "")
             + (" --prior paper" if args.prior == "paper" else "")}
+    meta["failed_proposals_total"] = {s: {m: int(sum(v)) for m, v in f.items()}
+                                      for s, f in failures.items()}
     pngs = plot_regret_pngs(result, out)
     summary_path = out.with_name(out.stem + "_summary.json")
     summary_path.write_text(json.dumps(meta, indent=2) + "\n")
+    failures_path = out.with_name("failures.json" if out.stem == "regret"
+                                  else out.stem + "_failures.json")
+    failures_path.write_text(json.dumps(failures, indent=2) + "\n")
     if not args.json:
         for s, summ in meta["summary"].items():
             print(s + ": " + "  ".join(f"{LABELS[m]} med@5 {v['5']['median']:.2e} @10 {v['10']['median']:.2e}"
                                        for m, v in summ.items() if "10" in v))
     write_result(args, result)
-    print(f"wrote {', '.join(map(str, pngs))} and {summary_path}", file=sys.stderr)
+    print(f"wrote {', '.join(map(str, pngs))}, {summary_path} and {failures_path}",
+          file=sys.stderr)
     return 0
 
 

@@ -1,0 +1,53 @@
+"""Where laps fail: the second output per lap, and the probability that a lap completes.
+
+The fixed failure cost tells the J model "bad", not "dangerous", and its plateau bends the LF–HF
+relation. So failure-aware proposals model a second output per lap — how much of the deviation
+limit it used, ``usage = max|e_y| / FAIL_E_Y`` — across fidelities like J (the same AR1 on LF and
+HF data), and weigh the expected improvement of J by P(complete) = P(usage < 1).
+
+The model's target is ``g = log(usage)``: a lap completes where g < 0. Laps that completed give
+their measured peak; a failed lap stopped at the limit, so its peak is censored there (and a lap
+that failed on the time limit may never have come near it). A failed lap is therefore given the
+fixed usage :data:`FAILED_USAGE` (2, i.e. the limit overshot by as much again): like the fixed
+failure cost of J, a conservative stand-in that puts failing regions clearly on the failing side
+(g = log 2) instead of on the boundary (g = 0, P = 0.5). numpy only.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+#: Stand-in usage of a failed lap (see the module docstring).
+FAILED_USAGE = 2.0
+#: Smallest usage modelled: a lap that used less than 1 % of the limit is as safe as one at 1 %.
+MIN_USAGE = 0.01
+#: Default p_min: a proposal needs P(complete) ≥ 0.8 — on the car one lap in five may still fail
+#: where the model is unsure, which keeps exploring; the paper's car failed 5 of 17.
+DEFAULT_P_MIN = 0.8
+#: How J is modelled next to the feasibility model: "completed" (J on completed laps only, the
+#: failures are the feasibility model's) or "fixed" (failed laps at the fixed cost, as the paper).
+J_DATA_CHOICES = ("completed", "fixed")
+
+
+def feasibility_target(max_abs_e_y, completed, fail_e_y: float) -> np.ndarray:
+    """g = log(usage) per lap: measured peak |e_y| / limit for completed laps, FAILED_USAGE for
+    failed ones."""
+    peak = np.asarray(max_abs_e_y, dtype=float)
+    done = np.asarray(completed, dtype=bool)
+    if peak.shape != done.shape:
+        raise ValueError("max_abs_e_y and completed need the same length")
+    usage = np.where(done, np.nan_to_num(peak, nan=fail_e_y) / fail_e_y, FAILED_USAGE)
+    return np.log(np.clip(usage, MIN_USAGE, FAILED_USAGE))
+
+
+def check_p_min(value: float) -> float:
+    """p_min as a float in (0, 1), or ValueError naming it."""
+    try:
+        p = float(value)
+    except (TypeError, ValueError):
+        raise ValueError(f"p_min must be a number, got {value!r}") from None
+    if not (math.isfinite(p) and 0.0 < p < 1.0):
+        raise ValueError(f"p_min must lie strictly between 0 and 1, got {value!r}")
+    return p
