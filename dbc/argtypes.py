@@ -32,6 +32,14 @@ def positive_float(text: str) -> float:
     return value
 
 
+def probability(text: str) -> float:
+    """A number strictly between 0 and 1."""
+    value = non_negative_float(text)
+    if not 0.0 < value < 1.0:
+        raise argparse.ArgumentTypeError(f"must lie strictly between 0 and 1, got {text!r}")
+    return value
+
+
 def int_at_least(low: int, high: int | None = None) -> Callable[[str], int]:
     """An integer ≥ ``low`` (and ≤ ``high`` if given)."""
 

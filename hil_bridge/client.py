@@ -21,7 +21,7 @@ handled here, not left to callers:
 - the frame handler never lets an exception escape into the Notifier.
 
 Safety rules the client enforces whatever its caller does: θ outside the safe envelope is
-refused before a frame is built (:class:`~hil_bridge.envelope.EnvelopeError`); a lap is only
+refused before a frame is built (:class:`~dbc.envelope.EnvelopeError`); a lap is only
 armed on a set whose acknowledgement echoed the expected set CRC; :meth:`EcuClient.abort` sends
 LAP_CMD ABORT before anything else (thread-safe as :meth:`EcuClient.abort_now`), and every way a
 lap can go wrong on the tool side (deviation seen in the telemetry, ECU silence, timeout, a
@@ -61,10 +61,10 @@ from dbc import (
     quantise,
     set_crc,
 )
+from dbc.envelope import Envelope
 from dbc.errors import HilTunerError
 from dbc.lap_contract import DT, TELEMETRY_MESSAGES
 from dbc.theta import to_normalised, to_physical, validate_theta
-from hil_bridge.envelope import Envelope
 from hil_bridge.heartbeat import (
     HB_TOOL_ID,
     KernelHeartbeat,
@@ -579,7 +579,7 @@ class EcuClient:
     async def write_params(self, theta_normalised: Sequence[float]) -> WriteResult:
         """Write θ (normalised [0,1]⁶) and wait until the ECU confirms exactly these values.
 
-        Raises ValueError (θ malformed), :class:`~hil_bridge.envelope.EnvelopeError` (outside
+        Raises ValueError (θ malformed), :class:`~dbc.envelope.EnvelopeError` (outside
         the safe envelope: nothing is sent), :class:`ParamRejected` (the ECU refused; INCOMPLETE
         and TIMEOUT are retried), :class:`AckTimeout` (no valid ack after 1 + ``retries``
         attempts, each with a new set id). After any failure there is no confirmed set.

@@ -36,6 +36,8 @@ class DemoSettings:
     n_ipv: int = 40
     n_ei: int = 40
     log_format: str = "mcap"  # per-lap logs: "mcap" or "mf4" (ASAM MDF 4)
+    failure_handling: str = "aware"  # failure-aware proposals, or "fixed" (the paper's)
+    p_min: float | None = None  # None: the session's default
 
 
 def say(msg: str) -> None:
@@ -60,8 +62,10 @@ def open_session(s: DemoSettings, proposer=None):
         session = Session.open(s.session, proposer=proposer)
         say(f"resuming session {s.session}: {len(session.trials())} trials so far")
     else:
-        session = Session.create(s.session, SessionConfig(scenario=LF_SCENARIO, seed=s.seed),
-                                 proposer=proposer)
+        fa = {} if s.p_min is None else {"p_min": s.p_min}
+        config = SessionConfig(scenario=LF_SCENARIO, seed=s.seed,
+                               failure_handling=s.failure_handling, **fa)
+        session = Session.create(s.session, config, proposer=proposer)
     if session.lf_dataset() is None:
         t0 = time.perf_counter()
         lf = _stage1(s)
@@ -163,6 +167,12 @@ def report(session, s: DemoSettings, wall: float) -> dict[str, Any]:
         "invalid_or_abandoned": len(lost),
         "lost_laps": [{"trial": t.number, "kind": t.kind, "status": t.status,
                        "why": t.note or t.status} for t in lost],
+        "failure_handling": session.config.failure_handling,
+        "p_min": session.config.p_min if session.config.failure_handling == "aware" else None,
+        # what the feasibility model predicted for each lap, against what the lap did
+        "p_complete_vs_outcome": [{"lap": i + 1, "p_complete": t.p_complete,
+                                   "completed": t.status == "completed"}
+                                  for i, t in enumerate(done) if t.p_complete is not None],
         "wall_time_s": round(wall, 1),
         "car": CAR_SCENARIO,
         "lf_scenario": LF_SCENARIO,

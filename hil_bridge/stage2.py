@@ -20,6 +20,7 @@ aborted       by the operator: left ``running`` for the operator to judge — :f
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -107,12 +108,15 @@ def tell_result(session, trial_no: int, result):
                             stats=result.stats.as_dict(), note=f"lap aborted: {result.reason}")
     outcome = LAP_TO_OUTCOME.get(result.status, "invalid")
     stats = result.stats.as_dict()
+    peak = result.max_abs_e_y
+    peak = float(peak) if peak is not None and math.isfinite(peak) else None
     if outcome == "completed":
         cost, terms = rescore(result, session.config.weights)
         return session.tell(trial_no, "completed", cost=cost, terms=terms,
-                            lap_time=result.lap_time, stats=stats)
+                            lap_time=result.lap_time, stats=stats, max_abs_e_y=peak)
     note = None if outcome == "failed" else f"lap {result.status}: {result.reason}"
-    return session.tell(trial_no, outcome, lap_time=result.lap_time, stats=stats, note=note)
+    return session.tell(trial_no, outcome, lap_time=result.lap_time, stats=stats, note=note,
+                        max_abs_e_y=peak)
 
 
 def resolve_abort(session, trial_no: int, *, as_failure: bool, note: str | None = None):

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from dbc import AbortReason, Codec, LapCommand, LapReason, LapState, NackReason, quantise
+from dbc.envelope import Envelope, EnvelopeError
 from dbc.lap_contract import FAIL_E_Y
 from dbc.theta import to_normalised, to_physical
 from hil_bridge.client import (
@@ -29,7 +30,6 @@ from hil_bridge.client import (
     ParamRejected,
     SyncEcuClient,
 )
-from hil_bridge.envelope import Envelope, EnvelopeError
 from hil_bridge.mcap_log import EventKind, McapLogReader, McapLogWriter
 from hil_bridge.recorder import LapRecorder
 from hil_bridge.simulated_car import embedded_car
@@ -362,7 +362,7 @@ async def test_a_stalled_watch_handles_what_arrived_before_it_judges_silence(mon
         result = await real_wait(*args, **kwargs)
         if stall["armed"] and not stall["done"]:
             stall["done"] = True
-            time.sleep(1.3)  # the watch's own step stalls: no drain runs before it judges
+            time.sleep(1.3)  # noqa: ASYNC251 - the watch step stalls: no drain before it judges
         return result
 
     def on_sample(sample) -> None:

@@ -8,6 +8,7 @@ laps on Sobol θ (small, so the first proposal's GP fit takes a second or two).
 from __future__ import annotations
 
 import asyncio
+import io
 import os
 import statistics
 import time
@@ -24,7 +25,7 @@ from dbc.theta import to_physical
 from hil_bridge.console import ConsoleApp
 from hil_bridge.console.app import lap_picture
 from hil_bridge.console.screens import ConfirmWriteScreen, NoteScreen, QuestionScreen
-from hil_bridge.console.widgets import HistoryTable, LapView, StatusBar
+from hil_bridge.console.widgets import HistoryTable, LapView, ProposalPanel, StatusBar
 from hil_bridge.recorder import Sample
 from hil_bridge.sim_objective import sim_objective
 from sim_ecu.lap import simulate_laps
@@ -49,6 +50,7 @@ def lf_set() -> LFDataset:
     theta = qmc.Sobol(6, scramble=True, seed=7).random(16)[:12]
     out = sim_objective("nominal")(theta)
     return LFDataset(theta=theta, cost=out["cost"], completed=out["completed"],
+                     terms={"max_abs_e_y": out["max_abs_e_y"]},
                      scenario="nominal", acquisition=["init"] * 12)
 
 
@@ -98,6 +100,16 @@ async def baseline_lap_running(pilot, app: ConsoleApp, min_samples: int = 150) -
     return app.trial.number
 
 
+def trial_panel_text(app: ConsoleApp) -> str:
+    """What the trial panel shows, as plain text."""
+    from rich.console import Console
+
+    panel = app.screen.query_one(ProposalPanel)
+    console = Console(width=160, record=True, file=io.StringIO())
+    console.print(panel.content)
+    return console.export_text()
+
+
 def history_rows(app: ConsoleApp) -> list[list[str]]:
     table = app.screen.query_one(HistoryTable)
     return [[str(c) for c in table.get_row_at(i)] for i in range(table.row_count)]
@@ -113,6 +125,9 @@ async def test_one_stage2_iteration_against_the_simulated_car(session_path: Path
         proposal = app.trial
         assert proposal.kind == "proposal" and proposal.status == "pending"
         assert proposal.pred_mean is not None and proposal.pred_std > 0
+        # failure-aware (the session default): P(complete) is predicted and shown with it
+        assert proposal.p_complete is not None and 0.0 <= proposal.p_complete <= 1.0
+        assert f"P(complete) {proposal.p_complete:.2f}" in trial_panel_text(app)
 
         await pilot.press("w")
         await until(pilot, lambda: isinstance(app.screen, ConfirmWriteScreen))
@@ -129,6 +144,8 @@ async def test_one_stage2_iteration_against_the_simulated_car(session_path: Path
         await until(pilot, lambda: app.busy is None and app.trial is None, what="lap end")
         rows = history_rows(app)
         assert rows[-1][0].startswith(str(proposal.number)) and rows[-1][2] == "completed"
+        # the prediction next to what the lap did
+        assert rows[-1][6] == f"{proposal.p_complete:.2f} ✓"
 
     with Session.open(session_path, readonly=True) as s:
         t = s.trial(proposal.number)
@@ -280,3 +297,17 @@ async def test_abort_reaches_the_bus_within_20_ms_of_the_key(session_path: Path)
 def test_car_options_are_refused_with_a_real_bus(session_path: Path) -> None:
     with pytest.raises(ValueError, match="embedded car"):
         ConsoleApp(session_path, interface="socketcan", channel="vcan0", car_options=RELAXED_CAR)
+
+
+def test_history_shows_p_complete_against_the_outcome() -> None:
+    from hil_bridge.console.widgets import p_complete_cell
+    from tuner.session_records import Trial
+
+    def trial(status: str, p: float | None) -> Trial:
+        return Trial(number=3, kind="proposal", theta=(0.5,) * 6, status=status,
+                     created_at="now", p_complete=p)
+
+    assert str(p_complete_cell(trial("failed", 0.93))) == "0.93 ✗"
+    assert str(p_complete_cell(trial("completed", 0.61))) == "0.61 ✓"
+    assert str(p_complete_cell(trial("pending", 0.61))) == "0.61"
+    assert str(p_complete_cell(trial("completed", None))) == ""  # a fixed-cost session's trial

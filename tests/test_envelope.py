@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from dbc.envelope import Envelope, EnvelopeError, EnvelopeSpecError
 from dbc.theta import THETA_TABLE, to_physical
-from hil_bridge.envelope import Envelope, EnvelopeError, EnvelopeSpecError
 
 
 def test_default_is_the_controller_table_and_admits_its_corners():

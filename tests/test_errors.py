@@ -7,10 +7,10 @@ import pytest
 from dbc.a2l import A2lError
 from dbc.bus import BusError
 from dbc.codec import EncodeError
+from dbc.envelope import EnvelopeError, EnvelopeSpecError
 from dbc.errors import HilTunerError
 from hil_bridge.client import AckTimeout, ClientStateError, NoConfirmedSet, ParamRejected
 from hil_bridge.dcm import DcmError
-from hil_bridge.envelope import EnvelopeError, EnvelopeSpecError
 from hil_bridge.errors import UserError
 from hil_bridge.mcap_log import McapLogError
 from hil_bridge.replay import ReplayError

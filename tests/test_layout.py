@@ -10,7 +10,7 @@ import pytest
 
 #: The car path: everything the tool runs against a real ECU.
 CAR_PATH = (
-    "hil_bridge.client", "hil_bridge.recorder", "hil_bridge.envelope", "hil_bridge.replay",
+    "hil_bridge.client", "hil_bridge.recorder", "dbc.envelope", "hil_bridge.replay",
     "hil_bridge.mcap_log", "hil_bridge.stage2", "hil_bridge.cliargs", "hil_bridge.commands.lap",
     "hil_bridge.commands.console", "hil_bridge.commands.replay", "hil_bridge.commands.session",
     "hil_bridge.console.app", "hil_bridge.console.screens", "hil_bridge.console.widgets",

@@ -17,6 +17,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
+from tuner import store
+from tuner.feasibility import FAILED_USAGE
 from tuner.lf_dataset import LFDataset
 from tuner.objective import CostTerms
 from tuner.session import CSV_COLUMNS, MANUAL_THETA, Session, SessionConfig, SessionError
@@ -51,7 +53,7 @@ class RecordingProposer:
     def __init__(self) -> None:
         self.calls: list[dict] = []
 
-    def __call__(self, X_lf, Y_lf, X_hf, Y_hf, *, kind, acquisition, seed):
+    def __call__(self, X_lf, Y_lf, X_hf, Y_hf, *, kind, acquisition, seed, **failure_aware):
         self.calls.append(
             {
                 "X_lf": X_lf.copy(),
@@ -61,6 +63,7 @@ class RecordingProposer:
                 "kind": kind,
                 "acquisition": acquisition,
                 "seed": seed,
+                **failure_aware,
             }
         )
         theta = (np.arange(6) * 0.1 + seed * 0.037) % 1.0
@@ -446,7 +449,7 @@ def test_file_is_wal_and_records_schema_version(session):
         meta = dict(conn.execute("SELECT key, value FROM meta").fetchall())
     finally:
         conn.close()
-    assert meta["schema_version"] == "1"
+    assert meta["schema_version"] == str(store.SCHEMA_VERSION)
     assert SessionConfig.from_json(meta["config"]) == session.config
 
 
@@ -494,10 +497,11 @@ def test_newer_schema_is_refused(tmp_path):
     p = tmp_path / "new.db"
     Session.create(p).close()
     conn = sqlite3.connect(p)
-    conn.execute("UPDATE meta SET value='2' WHERE key='schema_version'")
+    newer = store.SCHEMA_VERSION + 1
+    conn.execute("UPDATE meta SET value=? WHERE key='schema_version'", (str(newer),))
     conn.commit()
     conn.close()
-    with pytest.raises(SessionError, match="schema version 2, newer"):
+    with pytest.raises(SessionError, match=f"schema version {newer}, newer"):
         Session.open(p)
 
 
@@ -619,3 +623,69 @@ def test_end_to_end_with_the_default_proposer(tmp_path):
     with Session.open(path) as s:
         assert s.propose() == third
         assert s.training_data()[3].tolist() == [s.trial(1).cost, 1.0]
+
+
+def test_failure_aware_request_carries_peaks_p_min_and_the_envelope_box(tmp_path, proposer):
+    lf = make_lf()
+    lf.terms["max_abs_e_y"] = np.linspace(0.3, 1.2, len(lf.cost))
+    lf.terms["max_abs_e_y"][-1] = 3.05  # the failed run, stopped at the limit
+    envelope = {"k_p": [0.0, 0.04], "t_d": [0.01, 0.2]}
+    s = Session.create(tmp_path / "fa.db", SessionConfig(envelope=envelope, p_min=0.9),
+                       proposer=proposer)
+    s.set_lf_data(lf)
+    drive(s, "completed", cost=0.2, max_abs_e_y=0.6)
+    drive(s, "failed", max_abs_e_y=3.01)
+    s.propose()
+    call = proposer.calls[-1]
+    np.testing.assert_allclose(call["G_lf"][:-1], np.log(lf.terms["max_abs_e_y"][:-1] / 3.0))
+    assert call["G_lf"][-1] == pytest.approx(np.log(FAILED_USAGE))
+    np.testing.assert_allclose(call["G_hf"], [np.log(0.6 / 3.0), np.log(FAILED_USAGE)])
+    assert call["p_min"] == 0.9
+    from dbc.theta import THETA_TABLE, to_normalised
+    lo, hi = call["bounds"]
+    phys_lo = [t.low for t in THETA_TABLE]
+    phys_hi = [t.high for t in THETA_TABLE]
+    phys_lo[0], phys_hi[0], phys_lo[4], phys_hi[4] = 0.0, 0.04, 0.01, 0.2
+    np.testing.assert_allclose(lo, to_normalised(np.array(phys_lo)))
+    np.testing.assert_allclose(hi, to_normalised(np.array(phys_hi)))
+    assert s.trial(1).max_abs_e_y == pytest.approx(0.6)
+    s.close()
+
+
+def test_fixed_failure_handling_asks_the_paper_proposal(tmp_path, proposer):
+    s = Session.create(tmp_path / "fx.db", SessionConfig(failure_handling="fixed"),
+                       proposer=proposer)
+    s.set_lf_data(make_lf())
+    s.propose()
+    assert "G_lf" not in proposer.calls[-1] and "bounds" not in proposer.calls[-1]
+    s.close()
+    with pytest.raises(SessionError, match="failure handling"):
+        SessionConfig(failure_handling="clip")
+    with pytest.raises(SessionError, match="p_min"):
+        SessionConfig(p_min=1.5)
+
+
+def test_a_schema_1_file_is_upgraded_and_its_config_reads_as_fixed(tmp_path, proposer):
+    """A file of the previous release: no peak or P(complete) columns, no failure handling in
+    its config. Reading works; a writable open adds the columns and keeps its mode."""
+    p = tmp_path / "v1.db"
+    Session.create(p, proposer=proposer).close()
+    conn = sqlite3.connect(p)
+    cfg = json.loads(conn.execute("SELECT value FROM meta WHERE key='config'").fetchone()[0])
+    del cfg["failure_handling"], cfg["p_min"]
+    conn.execute("UPDATE meta SET value=? WHERE key='config'", (json.dumps(cfg),))
+    conn.execute("ALTER TABLE trials DROP COLUMN max_abs_e_y")
+    conn.execute("ALTER TABLE trials DROP COLUMN p_complete")
+    conn.execute("UPDATE meta SET value='1' WHERE key='schema_version'")
+    conn.commit()
+    conn.close()
+    with Session.open(p, readonly=True) as r:
+        assert r.config.failure_handling == "fixed"
+    with Session.open(p, proposer=proposer) as s:
+        s.set_lf_data(make_lf())
+        drive(s, "completed", cost=0.2, max_abs_e_y=0.5)
+        assert s.trial(1).max_abs_e_y == pytest.approx(0.5)
+    conn = sqlite3.connect(p)
+    assert conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()[0] == \
+        str(store.SCHEMA_VERSION)
+    conn.close()

@@ -20,7 +20,7 @@ from tuner.session import Session, SessionConfig
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _proposer(X_lf, Y_lf, X_hf, Y_hf, *, kind, acquisition, seed):
+def _proposer(X_lf, Y_lf, X_hf, Y_hf, *, kind, acquisition, seed, **_failure_aware):
     theta = np.linspace(0.1, 0.6, 6) + 0.01 * len(X_hf)
     return SimpleNamespace(
         theta=theta,

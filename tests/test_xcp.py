@@ -12,6 +12,7 @@ import pytest
 
 from dbc import quantise
 from dbc.a2l import A2lError, a2l_path, load_a2l, render_a2l
+from dbc.envelope import Envelope, EnvelopeError
 from dbc.theta import THETA_NAMES, THETA_TABLE, to_physical
 from dbc.xcp import (
     CAL_BASE,
@@ -26,7 +27,6 @@ from dbc.xcp import (
 )
 from hil_bridge.cli import main
 from hil_bridge.client import SyncEcuClient
-from hil_bridge.envelope import Envelope, EnvelopeError
 from hil_bridge.simulated_car import embedded_car
 from hil_bridge.xcp_writer import XcpParamWriter, XcpWriteError
 from sim_ecu.xcp_slave import XcpSlave

@@ -23,6 +23,11 @@ class ProposalRequest:
     kind: str
     acquisition: str
     seed: int
+    #: Failure-aware only: g = log(limit usage) per LF and HF point, p_min, and the search box.
+    G_lf: np.ndarray | None = None
+    G_hf: np.ndarray | None = None
+    p_min: float | None = None
+    bounds: np.ndarray | None = None
 
     @property
     def data(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -31,7 +36,13 @@ class ProposalRequest:
     @property
     def options(self) -> dict[str, Any]:
         """The proposer's keyword arguments."""
-        return {"kind": self.kind, "acquisition": self.acquisition, "seed": self.seed}
+        opts: dict[str, Any] = {"kind": self.kind, "acquisition": self.acquisition,
+                                "seed": self.seed}
+        if self.G_lf is not None:
+            opts.update(G_lf=self.G_lf, G_hf=self.G_hf, p_min=self.p_min)
+        if self.bounds is not None:
+            opts["bounds"] = self.bounds
+        return opts
 
 
 @dataclass

@@ -44,7 +44,10 @@ from typing import Any, Self
 
 import numpy as np
 
+from dbc.envelope import Envelope
+from dbc.lap_contract import FAIL_E_Y
 from tuner import store
+from tuner.feasibility import feasibility_target
 from tuner.objective import DEFAULT_WEIGHTS, check_weights, weighted_cost
 from tuner.proposal import Proposal, ProposalRequest
 from tuner.session_records import (
@@ -72,6 +75,8 @@ __all__ = [
 
 #: Outcomes :meth:`Session.tell` accepts (``interrupted`` is only ever set by a reopen).
 OUTCOMES = ("completed", "failed", "abandoned", "invalid")
+#: Peak |e_y| assumed for a completed lap told without one (see :meth:`Session.feasibility_data`).
+HALF_LIMIT = FAIL_E_Y / 2
 OPEN_STATUSES = ("pending", "running")
 _TERM_NAMES = ("e_y_rms", "e_psi_rms", "ddelta_rms")
 
@@ -177,6 +182,7 @@ class Session:
             if readonly:
                 conn.execute("PRAGMA query_only=ON")
             else:
+                store.upgrade(conn, meta)
                 with store.transaction(conn):
                     conn.execute(
                         "UPDATE trials SET status='interrupted', finished_at=? WHERE status='running'",
@@ -413,8 +419,42 @@ class Session:
         must use it too."""
         X_lf, Y_lf, X_hf, Y_hf = self.training_data()
         number = self._next_number()
-        return ProposalRequest(number, X_lf, Y_lf, X_hf, Y_hf, kind=self.config.model_kind,
-                               acquisition=self.config.acquisition, seed=self.config.seed + number)
+        c = self.config
+        feas: dict[str, Any] = {}
+        if c.failure_handling == "aware":
+            G_lf, G_hf = self.feasibility_data()
+            feas = {"G_lf": G_lf, "G_hf": G_hf, "p_min": c.p_min}
+        return ProposalRequest(number, X_lf, Y_lf, X_hf, Y_hf, kind=c.model_kind,
+                               acquisition=c.acquisition, seed=c.seed + number,
+                               bounds=self.search_bounds(), **feas)
+
+    def search_bounds(self) -> np.ndarray | None:
+        """The session's envelope as the optimiser's normalised box (None: the whole θ table)."""
+        if not self.config.envelope:
+            return None
+        try:
+            return Envelope.from_mapping(self.config.envelope).normalised_bounds()
+        except ValueError as exc:
+            raise SessionError(f"the session's envelope is unusable: {exc}") from None
+
+    def feasibility_data(self) -> tuple[np.ndarray, np.ndarray]:
+        """g = log(limit usage) of every LF point and of the HF rows of :meth:`training_data`,
+        in the same order (what failure-aware proposals model, :mod:`tuner.feasibility`). A
+        completed lap told without its peak |e_y| counts as halfway to the limit."""
+        lf = self._db.execute(
+            "SELECT completed, terms FROM lf_points ORDER BY idx").fetchall()
+        peak_lf = [json.loads(r["terms"]).get("max_abs_e_y") for r in lf]
+        hf = self._db.execute(
+            "SELECT status, max_abs_e_y FROM trials WHERE status IN ('completed', 'failed') "
+            "ORDER BY number"
+        ).fetchall()
+
+        def target(peaks: list[Any], done: list[bool]) -> np.ndarray:
+            e = np.array([HALF_LIMIT if v is None else float(v) for v in peaks], dtype=float)
+            return feasibility_target(np.nan_to_num(e, nan=HALF_LIMIT), done, FAIL_E_Y)
+
+        return (target(peak_lf, [bool(r["completed"]) for r in lf]),
+                target([r["max_abs_e_y"] for r in hf], [r["status"] == "completed" for r in hf]))
 
     def propose(self) -> Trial:
         """The next θ to drive, committed as ``pending`` before it is returned.
@@ -445,6 +485,7 @@ class Session:
                 pred_std=opt_float(p.std),
                 acq_value=opt_float(p.acq_value),
                 rho=opt_float(p.rho),
+                p_complete=opt_float(getattr(p, "p_complete", None)),
                 model_kind=p.kind,
                 seed=req.seed,
                 fit_seconds=opt_float(p.fit_seconds),
@@ -529,6 +570,7 @@ class Session:
         lap_time: float | None = None,
         note: str | None = None,
         stats: Mapping[str, Any] | None = None,
+        max_abs_e_y: float | None = None,
     ) -> Trial:
         """Record the outcome of an open trial (or settle an interrupted one, e.g. from its log).
 
@@ -537,6 +579,7 @@ class Session:
         the configured weights applied to them. ``failed`` feeds the configured failure cost to
         the model (a measured ``cost`` is kept for reference). ``abandoned`` needs a ``note`` with
         the reason. ``invalid`` marks a lap whose telemetry lost frames (pass ``stats``).
+        ``max_abs_e_y`` is the lap's peak |e_y| (m), what failure-aware proposals model.
         """
         conn = self._writable()
         if outcome not in OUTCOMES:
@@ -544,6 +587,9 @@ class Session:
         cost_v = None if cost is None else finite(cost, "cost")
         term_v = _terms(terms)
         lap_v = None if lap_time is None else finite(lap_time, "lap time")
+        peak_v = None if max_abs_e_y is None else finite(max_abs_e_y, "peak |e_y|")
+        if peak_v is not None and peak_v < 0:
+            raise SessionError(f"peak |e_y| cannot be negative, got {peak_v}")
         stats_json = None if stats is None else json_text(dict(stats), "frame statistics")
         if outcome == "completed":
             if cost_v is None:
@@ -573,14 +619,15 @@ class Session:
                 )
             conn.execute(
                 "UPDATE trials SET status=?, cost=?, model_cost=?, e_y_rms=?, e_psi_rms=?, "
-                "ddelta_rms=?, lap_time=?, note=COALESCE(?, note), stats=COALESCE(?, stats), "
-                "finished_at=? WHERE number=?",
+                "ddelta_rms=?, lap_time=?, max_abs_e_y=?, note=COALESCE(?, note), "
+                "stats=COALESCE(?, stats), finished_at=? WHERE number=?",
                 (
                     outcome,
                     cost_v,
                     model_cost,
                     *(term_v or (None, None, None)),
                     lap_v,
+                    peak_v,
                     note,
                     stats_json,
                     now_iso(),

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from dbc.theta import SAFE_THETA_NORMALISED, THETA_TABLE
+from tuner.feasibility import DEFAULT_P_MIN, check_p_min
 from tuner.objective import CAR_FAILURE_COST, DEFAULT_WEIGHTS, check_weights
 from tuner.store import SessionError
 
@@ -26,6 +27,7 @@ THETA_DIM = len(THETA_TABLE)
 MANUAL_THETA: tuple[float, ...] = SAFE_THETA_NORMALISED
 MODEL_KINDS = ("sfgp", "ar1", "nargp")
 ACQUISITIONS = ("logei", "ei")
+FAILURE_HANDLING = ("aware", "fixed")
 
 
 def now_iso() -> str:
@@ -90,6 +92,10 @@ class SessionConfig:
     model_kind: str = "ar1"
     acquisition: str = "logei"
     seed: int = 0
+    #: "aware": failure-aware proposals (:mod:`tuner.feasibility`), "fixed": the paper's fixed
+    #: failure cost only. Sessions from before the option existed read back as "fixed".
+    failure_handling: str = "aware"
+    p_min: float = DEFAULT_P_MIN
 
     def __post_init__(self) -> None:
         try:
@@ -107,6 +113,13 @@ class SessionConfig:
             )
         if isinstance(self.seed, bool) or not isinstance(self.seed, int):
             raise SessionError(f"seed must be an integer, got {self.seed!r}")
+        if self.failure_handling not in FAILURE_HANDLING:
+            raise SessionError(f"failure handling must be one of {FAILURE_HANDLING}, "
+                               f"got {self.failure_handling!r}")
+        try:
+            object.__setattr__(self, "p_min", check_p_min(self.p_min))
+        except ValueError as exc:
+            raise SessionError(str(exc)) from None
         if self.envelope is not None:
             if not isinstance(self.envelope, Mapping):
                 raise SessionError("envelope must be a mapping (JSON object)")
@@ -120,6 +133,7 @@ class SessionConfig:
         data = json.loads(text)
         known = {f.name for f in fields(cls)}
         data = {k: v for k, v in data.items() if k in known}
+        data.setdefault("failure_handling", "fixed")  # what a session had before the option
         for key in ("weights", "manual_theta"):
             if key in data:
                 data[key] = tuple(data[key])
@@ -145,10 +159,12 @@ class Trial:
     e_psi_rms: float | None = None
     ddelta_rms: float | None = None
     lap_time: float | None = None
+    max_abs_e_y: float | None = None
     pred_mean: float | None = None
     pred_std: float | None = None
     acq_value: float | None = None
     rho: float | None = None
+    p_complete: float | None = None
     model_kind: str | None = None
     seed: int | None = None
     fit_seconds: float | None = None

@@ -28,7 +28,11 @@ from pathlib import Path
 from dbc.errors import HilTunerError
 
 APP_ID = "hil-tuner-session"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+#: Columns added since schema 1, with their SQL type: a writable open adds them to an older file.
+ADDED_COLUMNS: dict[int, tuple[tuple[str, str, str], ...]] = {
+    2: (("trials", "max_abs_e_y", "REAL"), ("trials", "p_complete", "REAL")),
+}
 
 STATUSES = ("pending", "running", "completed", "failed", "abandoned", "interrupted", "invalid")
 KINDS = ("proposal", "baseline-manual", "baseline-sim", "imported")
@@ -57,10 +61,12 @@ CREATE TABLE trials (
     e_psi_rms    REAL,
     ddelta_rms   REAL,
     lap_time     REAL,
+    max_abs_e_y  REAL,                  -- the lap's peak |e_y| in m (of a failed lap: at its end)
     pred_mean    REAL,
     pred_std     REAL,
     acq_value    REAL,
     rho          REAL,
+    p_complete   REAL,                  -- P(lap completes) predicted by a failure-aware proposal
     model_kind   TEXT,
     seed         INTEGER,
     fit_seconds  REAL,
@@ -136,6 +142,20 @@ def read_meta(conn: sqlite3.Connection, path: Path) -> dict[str, str]:
     if version < 1:
         raise SessionError(f"{path}: invalid schema version {version}")
     return meta
+
+
+def upgrade(conn: sqlite3.Connection, meta: dict[str, str]) -> None:
+    """Bring a file of an older schema to :data:`SCHEMA_VERSION` (columns added, in one
+    transaction); older hil-tuners then refuse it as newer, which it is."""
+    version = int(meta["schema_version"])
+    if version >= SCHEMA_VERSION:
+        return
+    with transaction(conn):
+        for v in range(version + 1, SCHEMA_VERSION + 1):
+            for table, column, sql_type in ADDED_COLUMNS.get(v, ()):
+                conn.execute(f"ALTER TABLE {table} ADD COLUMN {column} {sql_type}")
+        set_meta(conn, "schema_version", str(SCHEMA_VERSION))
+    meta["schema_version"] = str(SCHEMA_VERSION)
 
 
 def set_meta(conn: sqlite3.Connection, key: str, value: str) -> None:

@@ -5,8 +5,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from dbc.argtypes import int_at_least, non_negative_float
+from dbc.argtypes import int_at_least, non_negative_float, probability
 from hil_bridge.cliargs import output_dir, print_json
+from tuner.feasibility import DEFAULT_P_MIN
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -28,6 +29,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ei", type=int_at_least(0), default=40, help="stage-1 EI runs (default 40)")
     p.add_argument("--log-format", choices=("mcap", "mf4"), default="mcap",
                    help="per-lap logs in OUT/logs: MCAP (default) or ASAM MDF 4 (.mf4)")
+    p.add_argument("--failure-handling", choices=("aware", "fixed"), default="aware",
+                   help="aware (default): proposals weigh LogEI by P(lap completes) and need "
+                   "P >= --p-min; fixed: the paper's fixed failure cost only (a new session "
+                   "only; a resumed one keeps its own)")
+    p.add_argument("--p-min", type=probability, default=None,
+                   help=f"least P(complete) of a failure-aware proposal (default {DEFAULT_P_MIN})")
     p.add_argument("--json", action="store_true", help="print summary.json")
     p.set_defaults(func=run)
 
@@ -37,7 +44,8 @@ def run(args: argparse.Namespace) -> int:
     out = output_dir(args.out, "--out")
     s = DemoSettings(out=out, session=Path(args.session) if args.session else out / "session.db",
                      laps=args.laps, time_scale=args.time_scale, seed=args.seed,
-                     n_ipv=args.ipv, n_ei=args.ei, log_format=args.log_format)
+                     n_ipv=args.ipv, n_ei=args.ei, log_format=args.log_format,
+                     failure_handling=args.failure_handling, p_min=args.p_min)
     summary = run_demo(s)
     if args.json:
         print_json(summary)

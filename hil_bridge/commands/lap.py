@@ -78,9 +78,9 @@ def _check_args(args: argparse.Namespace) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from dbc.bus import open_bus
+    from dbc.envelope import Envelope, EnvelopeError, EnvelopeSpecError
     from hil_bridge.can_config import resolve_bus
     from hil_bridge.client import ParamWriteError, SyncEcuClient
-    from hil_bridge.envelope import Envelope, EnvelopeError, EnvelopeSpecError
     from hil_bridge.heap_freeze import freeze_heap
     from hil_bridge.mdf_log import open_log
     from hil_bridge.xcp_writer import make_writer

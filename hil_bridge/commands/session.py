@@ -102,6 +102,9 @@ def format_summary(s: dict[str, Any]) -> str:
             f"  failure cost={c['failure_cost']:g}"
         ),
         f"  manual θ: {' '.join(f'{v:.2f}' for v in c['manual_theta'])}",
+        "  failures: " + ("failure-aware proposals, P(complete) >= "
+                          f"{c['p_min']:g}" if c.get("failure_handling") == "aware"
+                          else "fixed cost only (the paper's)"),
     ]
     if c["envelope"] is not None:
         lines.append(f"  envelope: {json.dumps(c['envelope'])}")

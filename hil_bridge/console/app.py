@@ -224,8 +224,8 @@ class ConsoleApp(App):
         self.run_worker(self._connect(), name="connect", group="bus")
 
     async def _connect(self) -> None:
+        from dbc.envelope import Envelope, EnvelopeSpecError
         from dbc.errors import HilTunerError
-        from hil_bridge.envelope import Envelope, EnvelopeSpecError
 
         assert self.session is not None
         try:
@@ -376,8 +376,8 @@ class ConsoleApp(App):
     async def _write(self, trial: Trial) -> None:
         import can
 
+        from dbc.envelope import EnvelopeError
         from hil_bridge.client import ClientStateError, ParamWriteError
-        from hil_bridge.envelope import EnvelopeError
         from hil_bridge.stage2 import write_trial
 
         self.confirmed = None

@@ -112,7 +112,7 @@ class SessionSetupScreen(Screen[dict]):
 
     @on(Button.Pressed, "#create")
     def action_create(self) -> None:
-        from hil_bridge.envelope import Envelope, EnvelopeSpecError
+        from dbc.envelope import Envelope, EnvelopeSpecError
         from sim_ecu.scenarios import get_scenario
         from tuner.session_records import SessionConfig
 
@@ -338,9 +338,11 @@ class NoteScreen(ModalScreen[str | None]):
 def session_config_text(config) -> str:
     """The session's configuration in one short line (for the main screen)."""
     env = "controller table" if not config.envelope else json.dumps(config.envelope)
+    aware = (f"  P(complete) >= {config.p_min:g}" if config.failure_handling == "aware"
+             else "  (fixed cost only)")
     return (f"scenario {config.scenario}  weights {','.join(f'{w:g}' for w in config.weights)}  "
-            f"failure cost {config.failure_cost:g}  model {config.model_kind}/{config.acquisition}"
-            f"  envelope {env}")
+            f"failure cost {config.failure_cost:g}{aware}  "
+            f"model {config.model_kind}/{config.acquisition}  envelope {env}")
 
 
 __all__ = [

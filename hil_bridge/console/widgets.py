@@ -54,6 +54,7 @@ class ProposalPanel(Static):
         if trial.kind == "proposal":
             pred = Text.assemble(
                 "predicted J ", (f"{_fmt(trial.pred_mean)} ± {_fmt(trial.pred_std)}", "bold"),
+                *p_complete_parts(trial),
                 f"   acq {_fmt(trial.acq_value, '.3g')}   ρ {_fmt(trial.rho, '.3f')}"
                 f"   ({trial.model_kind or '?'})",
             )
@@ -220,7 +221,25 @@ class LapView(Vertical):
 # ---------------------------------------------------------------------------------- history
 
 
-HISTORY_COLUMNS = ("#", "kind", "status", "J", "lap s", "predicted", "note")
+HISTORY_COLUMNS = ("#", "kind", "status", "J", "lap s", "predicted", "P(complete)", "note")
+
+
+def p_complete_parts(trial: Trial) -> tuple:
+    """``   P(complete) 0.93`` for a failure-aware proposal (red below one half), else nothing."""
+    if trial.p_complete is None:
+        return ()
+    style = "bold red" if trial.p_complete < 0.5 else "bold"
+    return ("   P(complete) ", (f"{trial.p_complete:.2f}", style))
+
+
+def p_complete_cell(t: Trial) -> Text:
+    """The prediction next to what the lap did: ``0.93 ✓`` / ``0.93 ✗`` (✗ in red)."""
+    if t.p_complete is None:
+        return Text("")
+    outcome = {"completed": ("✓", "green"), "failed": ("✗", "bold red")}.get(t.status)
+    if outcome is None:
+        return Text(f"{t.p_complete:.2f}")
+    return Text.assemble(f"{t.p_complete:.2f} ", outcome)
 
 
 class HistoryTable(DataTable):
@@ -240,7 +259,8 @@ class HistoryTable(DataTable):
             number = Text(f"{t.number}{' ★' if t.number == best_number else ''}")
             pred = "" if t.pred_mean is None else f"{t.pred_mean:.4f}±{_fmt(t.pred_std, '.3f')}"
             self.add_row(number, t.kind, status, _fmt(t.cost, ".4f", ""),
-                         _fmt(t.lap_time, ".2f", ""), pred, t.note or "", key=str(t.number))
+                         _fmt(t.lap_time, ".2f", ""), pred, p_complete_cell(t), t.note or "",
+                         key=str(t.number))
         if trials:
             self.move_cursor(row=len(trials) - 1)
 

@@ -77,8 +77,8 @@ def _names(text: str, what: str) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil_bridge.cliargs import check_scenario
     from dbc.lap_contract import FAIL_E_Y
+    from hil_bridge.cliargs import check_scenario
     from hil_bridge.sim_objective import sim_objective
     from tuner.bench.regret import LABELS, METHODS, regret_study, summarise
     from tuner.feasibility import feasibility_target

@@ -1,7 +1,7 @@
 """The safe envelope: per-parameter physical [min, max] that the bridge enforces on every write.
 
-The tuner proposes θ anywhere in its search box; what may actually be written to a car is a
-separate, operator-owned decision. The bridge checks θ against this envelope in
+What may be written to a car is an operator-owned decision. The tuner searches only inside the
+envelope (:meth:`Envelope.normalised_bounds`), and the bridge checks θ against it in
 ``EcuClient.write_params`` before a single frame is built, whatever the caller asks, so a bug in
 the optimiser (or a hand-typed θ) can never reach the ECU outside the agreed bounds.
 
@@ -18,8 +18,10 @@ import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
+import numpy as np
+
 from dbc.errors import HilTunerError
-from dbc.theta import THETA_TABLE
+from dbc.theta import THETA_TABLE, to_normalised
 
 
 class EnvelopeError(HilTunerError, ValueError):
@@ -53,6 +55,12 @@ class Envelope:
     def as_dict(self) -> dict[str, list[float]]:
         """``{name: [min, max]}`` (JSON form, accepted back by :meth:`from_mapping`)."""
         return {n: [lo, hi] for n, (lo, hi) in zip(_NAMES, self.bounds)}
+
+    def normalised_bounds(self) -> np.ndarray:
+        """[2, 6]: lower and upper bound per θ in the tuner's normalised coordinates (the box
+        the optimiser searches, so that no proposal lies outside what may be written)."""
+        b = np.array(self.bounds, dtype=float).T
+        return np.clip(to_normalised(b), 0.0, 1.0)
 
     def check(self, theta_physical: Sequence[float]) -> None:
         """Raise :class:`EnvelopeError` for the first parameter outside its bound."""
