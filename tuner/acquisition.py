@@ -13,6 +13,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import gpytorch
 import numpy as np
 import torch
@@ -99,17 +101,23 @@ class FailureAware(AcquisitionFunction):
     LF-only first proposal's posterior mean).
     """
 
-    def __init__(self, base: AcquisitionFunction, feasibility: Model, p_min: float,
-                 weigh: bool = True) -> None:
+    def __init__(self, base: AcquisitionFunction, feasibility: Model | Sequence[Model],
+                 p_min: float, weigh: bool = True) -> None:
         super().__init__(model=base.model)
-        self.base, self.feasibility, self.weigh = base, feasibility, weigh
+        self.base, self.weigh = base, weigh
+        self.feasibility = [feasibility] if isinstance(feasibility, Model) else list(feasibility)
         self.log_p_min = float(np.log(p_min))
 
     def log_p_complete(self, X: Tensor) -> Tensor:
-        post = self.feasibility.posterior(X)
-        mean = post.mean.squeeze(-1).squeeze(-1)
-        std = post.variance.clamp_min(1e-12).sqrt().squeeze(-1).squeeze(-1)
-        return log_ndtr(-mean / std)
+        """The smallest log P(complete) of the feasibility models (each must agree)."""
+        out = None
+        for model in self.feasibility:
+            post = model.posterior(X)
+            mean = post.mean.squeeze(-1).squeeze(-1)
+            std = post.variance.clamp_min(1e-12).sqrt().squeeze(-1).squeeze(-1)
+            log_p = log_ndtr(-mean / std)
+            out = log_p if out is None else torch.minimum(out, log_p)
+        return out
 
     def forward(self, X: Tensor) -> Tensor:
         log_p = self.log_p_complete(X)
@@ -118,12 +126,17 @@ class FailureAware(AcquisitionFunction):
         return value + log_p if self.weigh else value
 
 
-def p_complete(feasibility: Model, theta: np.ndarray) -> float:
-    """P(complete) at one θ under a feasibility model of g = log(limit usage)."""
+def p_complete(feasibility: Model | Sequence[Model], theta: np.ndarray) -> float:
+    """P(complete) at one θ under feasibility models of g = log(limit usage) (the smallest)."""
+    models = [feasibility] if isinstance(feasibility, Model) else list(feasibility)
+    x = torch.as_tensor(theta, dtype=torch.float64).reshape(1, -1)
     with torch.no_grad():
-        post = feasibility.posterior(torch.as_tensor(theta, dtype=torch.float64).reshape(1, -1))
-        z = -post.mean.squeeze() / post.variance.clamp_min(1e-12).sqrt().squeeze()
-        return float(torch.special.ndtr(z))
+        ps = []
+        for m in models:
+            post = m.posterior(x)
+            z = -post.mean.squeeze() / post.variance.clamp_min(1e-12).sqrt().squeeze()
+            ps.append(float(torch.special.ndtr(z)))
+    return min(ps)
 
 
 def unit_bounds(d: int) -> Tensor:

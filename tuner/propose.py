@@ -11,8 +11,13 @@ every model kind (SFGP-BO included), so benchmarks start all methods from the sa
 reported mean/std are then the LF GP's prediction there.
 
 Failure-aware proposals (``G_lf``/``G_hf`` given: g = log(limit usage) per point, see
-:mod:`tuner.feasibility`): a second AR1 models g, and the acquisition is LogEI(J) weighed by
-P(complete) with P ≥ ``p_min`` required (:class:`tuner.acquisition.FailureAware`); the first
+:mod:`tuner.feasibility`): g is modelled twice — by an AR1 over LF and HF data, and by a GP on the
+car's laps alone — and P(complete) is the smaller of the two. The AR1 alone was overconfident
+where the simulation calls a region safe that the car has not tried (every failed proposal of the
+regret benchmark had P ≥ 0.98); the HF-only GP reverts to its prior away from the car's laps,
+so a proposal needs car laps nearby that completed, or a LF map the car's laps confirm. The
+acquisition is LogEI(J) weighed by P(complete) with P ≥ ``p_min`` required
+(:class:`tuner.acquisition.FailureAware`); the first
 proposal is the LF mean's minimiser among points with P_LF(complete) ≥ p_min. J is then fitted on
 all laps with the fixed failure cost (``j_data="fixed"``, the paper's, the default) or on completed
 laps only (``"completed"``, while the HF data hold one; ``bench/results/regret_fa.json``
@@ -100,7 +105,8 @@ def propose_next(
     model = fit_model(kind, Xl, Yl, Xh, Yh, seed=seed, prior=prior)
     feas_model = None
     if feas is not None:
-        feas_model = fit_model("ar1", *feas, seed=seed, prior=prior)
+        feas_model = [fit_model("ar1", *feas, seed=seed, prior=prior),
+                      fit_model("sfgp", *feas, seed=seed, prior=prior)]  # the HF-only guard
     t1 = time.perf_counter()
     acqf = improvement_acquisition(model, Yh, acquisition)
     if feas_model is not None:
