@@ -101,6 +101,7 @@ async def test_setup_form_creates_the_session_file_and_moves_to_stage1(tmp_path:
         await type_into(pilot, screen, "weights", "2, 4,0.05")
         await type_into(pilot, screen, "failure_cost", "0.8")
         await type_into(pilot, screen, "manual_theta", "0.5,0.4,0.8,0.7,0.3,0.25")
+        await type_into(pilot, screen, "p_min", "")  # empty: the paper's fixed cost only
         await pilot.click("#create")
         s1 = await on_stage1_screen(pilot, app)
         assert path.is_file()
@@ -117,6 +118,7 @@ async def test_setup_form_creates_the_session_file_and_moves_to_stage1(tmp_path:
     assert cfg.manual_theta == (0.5, 0.4, 0.8, 0.7, 0.3, 0.25)
     assert cfg.envelope is not None
     assert cfg.envelope["k_p"] == [0.0, 0.05] and cfg.envelope["t_d"] == [0.01, 0.2]
+    assert cfg.failure_handling == "fixed"
 
 
 async def test_setup_defaults_with_ctrl_s_create_the_default_session(tmp_path: Path) -> None:
@@ -133,6 +135,7 @@ async def test_setup_defaults_with_ctrl_s_create_the_default_session(tmp_path: P
     assert cfg.weights == tuple(DEFAULT_WEIGHTS)
     assert cfg.failure_cost == 1.0
     assert cfg.manual_theta == MANUAL_THETA
+    assert (cfg.failure_handling, cfg.p_min) == ("aware", 0.8)  # failure-aware by default
 
 
 BAD_SETUP = [
@@ -149,6 +152,8 @@ BAD_SETUP = [
     ("envelope", "zz=0:1", "unknown parameter(s) zz"),
     ("scenario", "no-such-track", "unknown scenario 'no-such-track'"),
     ("scenario", "", "unknown scenario ''"),
+    ("p_min", "often", "P(complete) must be a number"),
+    ("p_min", "1", "p_min must lie strictly between 0 and 1"),
 ]
 
 
@@ -177,7 +182,7 @@ async def test_invalid_setup_input_shows_an_error_and_creates_nothing(
 
         # corrected, the same form creates the session
         good = {"weights": "2,4,0.05", "failure_cost": "0.8", "manual_theta": "0.5," * 5 + "0.5",
-                "envelope": "k_p=0:0.05", "scenario": "nominal"}
+                "envelope": "k_p=0:0.05", "scenario": "nominal", "p_min": "0.9"}
         await type_into(pilot, screen, wid, good[wid])
         await pilot.click("#create")
         await on_stage1_screen(pilot, app)

@@ -68,8 +68,19 @@ def _floats(text: str, n: int, what: str) -> tuple[float, ...]:
     return values
 
 
+def _failure_handling(text: str) -> dict[str, object]:
+    """The setup form's P(complete) field as SessionConfig arguments (empty: fixed cost only)."""
+    if not text:
+        return {"failure_handling": "fixed"}
+    try:
+        return {"failure_handling": "aware", "p_min": float(text)}
+    except ValueError:
+        raise ValueError(f"P(complete) must be a number in (0, 1), got {text!r}") from None
+
+
 class SessionSetupScreen(Screen[dict]):
-    """A new session file: stage-1 scenario, safe envelope, weights, failure cost, manual θ.
+    """A new session file: stage-1 scenario, safe envelope, weights, failure cost, manual θ,
+    the least P(complete) of a failure-aware proposal.
 
     Dismisses with the ``SessionConfig`` keyword arguments once they pass the session's own
     checks and name a known scenario; an error is shown here and the form keeps what was typed.
@@ -84,6 +95,7 @@ class SessionSetupScreen(Screen[dict]):
 
     def compose(self) -> ComposeResult:
         from sim_ecu.scenarios import SCENARIO_NAMES
+        from tuner.feasibility import DEFAULT_P_MIN
         from tuner.objective import CAR_FAILURE_COST, DEFAULT_WEIGHTS
         from tuner.session_records import MANUAL_THETA
 
@@ -100,6 +112,9 @@ class SessionSetupScreen(Screen[dict]):
             yield Input(f"{CAR_FAILURE_COST:g}", id="failure_cost")
             yield Label("Manual baseline θ, normalised (6 numbers in [0,1])")
             yield Input(",".join(f"{t:g}" for t in MANUAL_THETA), id="manual_theta")
+            yield Label("Least P(lap completes) of a proposal (failure-aware; empty = the "
+                        "paper's fixed failure cost only)")
+            yield Input(f"{DEFAULT_P_MIN:g}", id="p_min")
             yield Static(id="setup-error", classes="error")
             yield Button("Create session", id="create", variant="primary")
         yield Footer()
@@ -130,6 +145,7 @@ class SessionSetupScreen(Screen[dict]):
                 "weights": _floats(self._value("weights"), 3, "cost weights"),
                 "failure_cost": failure_cost,
                 "manual_theta": _floats(self._value("manual_theta"), 6, "manual θ"),
+                **_failure_handling(self._value("p_min")),
             }
             get_scenario(config["scenario"])  # stage 1 simulates it: an unknown name is an error
             SessionConfig(**config)  # the session's checks (SessionError is a ValueError)
