@@ -110,14 +110,7 @@ class FailureAware(AcquisitionFunction):
 
     def log_p_complete(self, X: Tensor) -> Tensor:
         """The smallest log P(complete) of the feasibility models (each must agree)."""
-        out = None
-        for model in self.feasibility:
-            post = model.posterior(X)
-            mean = post.mean.squeeze(-1).squeeze(-1)
-            std = post.variance.clamp_min(1e-12).sqrt().squeeze(-1).squeeze(-1)
-            log_p = log_ndtr(-mean / std)
-            out = log_p if out is None else torch.minimum(out, log_p)
-        return out
+        return torch.stack([_log_p_complete(m, X) for m in self.feasibility]).amin(dim=0)
 
     def forward(self, X: Tensor) -> Tensor:
         log_p = self.log_p_complete(X)
@@ -126,17 +119,20 @@ class FailureAware(AcquisitionFunction):
         return value + log_p if self.weigh else value
 
 
+def _log_p_complete(model: Model, X: Tensor) -> Tensor:
+    """log Φ(−μ_g/σ_g) of a model of g = log(limit usage), one value per q = 1 batch."""
+    post = model.posterior(X)
+    mean = post.mean.squeeze(-1).squeeze(-1)
+    std = post.variance.clamp_min(1e-12).sqrt().squeeze(-1).squeeze(-1)
+    return log_ndtr(-mean / std)
+
+
 def p_complete(feasibility: Model | Sequence[Model], theta: np.ndarray) -> float:
     """P(complete) at one θ under feasibility models of g = log(limit usage) (the smallest)."""
     models = [feasibility] if isinstance(feasibility, Model) else list(feasibility)
-    x = torch.as_tensor(theta, dtype=torch.float64).reshape(1, -1)
+    x = torch.as_tensor(theta, dtype=torch.float64).reshape(1, 1, -1)
     with torch.no_grad():
-        ps = []
-        for m in models:
-            post = m.posterior(x)
-            z = -post.mean.squeeze() / post.variance.clamp_min(1e-12).sqrt().squeeze()
-            ps.append(float(torch.special.ndtr(z)))
-    return min(ps)
+        return float(min(_log_p_complete(m, x).exp().item() for m in models))
 
 
 def unit_bounds(d: int) -> Tensor:

@@ -20,8 +20,8 @@ acquisition is LogEI(J) weighed by P(complete) with P ≥ ``p_min`` required
 (:class:`tuner.acquisition.FailureAware`); the first
 proposal is the LF mean's minimiser among points with P_LF(complete) ≥ p_min. J is then fitted on
 all laps with the fixed failure cost (``j_data="fixed"``, the paper's, the default) or on completed
-laps only (``"completed"``, while the HF data hold one; ``bench/results/regret_fa.json``
-compares the two). ``bounds`` confines the search to the operator's
+laps only (``"completed"``, while the HF data hold one; it failed more laps in the regret
+benchmark, see the README). ``bounds`` confines the search to the operator's
 envelope (normalised [2, d]) in either mode.
 """
 
