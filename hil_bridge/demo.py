@@ -24,6 +24,7 @@ from hil_bridge.proposer_process import PrecomputedProposer, propose_off_loop
 from hil_bridge.sim_objective import LF_SCENARIO
 from hil_bridge.simulated_car import DEFAULT_SCENARIO as CAR_SCENARIO
 from hil_bridge.stage2 import drive_trial, write_trial
+from tuner.feasibility import DEFAULT_P_MIN
 
 
 @dataclass
@@ -37,7 +38,7 @@ class DemoSettings:
     n_ei: int = 40
     log_format: str = "mcap"  # per-lap logs: "mcap" or "mf4" (ASAM MDF 4)
     failure_handling: str = "aware"  # failure-aware proposals, or "fixed" (the paper's)
-    p_min: float | None = None  # None: the session's default
+    p_min: float = DEFAULT_P_MIN  # least P(complete) of a failure-aware proposal
 
 
 def say(msg: str) -> None:
@@ -62,9 +63,8 @@ def open_session(s: DemoSettings, proposer=None):
         session = Session.open(s.session, proposer=proposer)
         say(f"resuming session {s.session}: {len(session.trials())} trials so far")
     else:
-        fa = {} if s.p_min is None else {"p_min": s.p_min}
         config = SessionConfig(scenario=LF_SCENARIO, seed=s.seed,
-                               failure_handling=s.failure_handling, **fa)
+                               failure_handling=s.failure_handling, p_min=s.p_min)
         session = Session.create(s.session, config, proposer=proposer)
     if session.lf_dataset() is None:
         t0 = time.perf_counter()

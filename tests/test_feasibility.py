@@ -7,7 +7,12 @@ import numpy as np
 import pytest
 from scipy.stats import qmc
 
-from tuner.feasibility import FAILED_USAGE, check_p_min, feasibility_target
+from tuner.feasibility import (
+    FAILED_USAGE,
+    UNKNOWN_PEAK_USAGE,
+    check_p_min,
+    feasibility_target,
+)
 from tuner.propose import propose_next
 
 FAIL_X0 = 0.6  # laps fail where x0 > FAIL_X0
@@ -39,6 +44,8 @@ def test_feasibility_target_marks_failures_and_clips():
     g = feasibility_target([0.3, 2.9, 3.4, float("nan")], [True, True, False, False], 3.0)
     assert g[0] == pytest.approx(np.log(0.1)) and g[1] < 0
     assert g[2] == g[3] == pytest.approx(np.log(FAILED_USAGE))
+    unknown = feasibility_target([None, float("nan")], [True, True], 3.0)
+    np.testing.assert_allclose(unknown, np.log(UNKNOWN_PEAK_USAGE))  # told without a peak
     with pytest.raises(ValueError):
         check_p_min(1.0)
 

@@ -10,7 +10,9 @@ their measured peak; a failed lap stopped at the limit, so its peak is censored 
 that failed on the time limit may never have come near it). A failed lap is therefore given the
 fixed usage :data:`FAILED_USAGE` (2, i.e. the limit overshot by as much again): like the fixed
 failure cost of J, a conservative stand-in that puts failing regions clearly on the failing side
-(g = log 2) instead of on the boundary (g = 0, P = 0.5). numpy only.
+(g = log 2) instead of on the boundary (g = 0, P = 0.5). A completed lap whose peak is not known
+(told by hand, or non-finite in an LF file) counts as halfway to the limit. numpy and the
+contract's plain constants only.
 """
 
 from __future__ import annotations
@@ -19,8 +21,12 @@ import math
 
 import numpy as np
 
+from dbc.lap_contract import FAIL_E_Y
+
 #: Stand-in usage of a failed lap (see the module docstring).
 FAILED_USAGE = 2.0
+#: Usage of a completed lap whose peak |e_y| is unknown.
+UNKNOWN_PEAK_USAGE = 0.5
 #: Smallest usage modelled: a lap that used less than 1 % of the limit is as safe as one at 1 %.
 MIN_USAGE = 0.01
 #: Default p_min: a proposal needs P(complete) ≥ 0.8 — on the car one lap in five may still fail
@@ -31,14 +37,15 @@ DEFAULT_P_MIN = 0.8
 J_DATA_CHOICES = ("completed", "fixed")
 
 
-def feasibility_target(max_abs_e_y, completed, fail_e_y: float) -> np.ndarray:
-    """g = log(usage) per lap: measured peak |e_y| / limit for completed laps, FAILED_USAGE for
-    failed ones."""
-    peak = np.asarray(max_abs_e_y, dtype=float)
+def feasibility_target(max_abs_e_y, completed, fail_e_y: float = FAIL_E_Y) -> np.ndarray:
+    """g = log(usage) per lap: measured peak |e_y| / limit for completed laps (None or NaN:
+    UNKNOWN_PEAK_USAGE), FAILED_USAGE for failed ones."""
+    peak = np.array([np.nan if v is None else v for v in np.ravel(max_abs_e_y)], dtype=float)
     done = np.asarray(completed, dtype=bool)
     if peak.shape != done.shape:
         raise ValueError("max_abs_e_y and completed need the same length")
-    usage = np.where(done, np.nan_to_num(peak, nan=fail_e_y) / fail_e_y, FAILED_USAGE)
+    usage = np.where(np.isnan(peak), UNKNOWN_PEAK_USAGE, peak / fail_e_y)
+    usage = np.where(done, usage, FAILED_USAGE)
     return np.log(np.clip(usage, MIN_USAGE, FAILED_USAGE))
 
 

@@ -45,7 +45,6 @@ from typing import Any, Self
 import numpy as np
 
 from dbc.envelope import Envelope
-from dbc.lap_contract import FAIL_E_Y
 from tuner import store
 from tuner.feasibility import feasibility_target
 from tuner.objective import DEFAULT_WEIGHTS, check_weights, weighted_cost
@@ -75,8 +74,6 @@ __all__ = [
 
 #: Outcomes :meth:`Session.tell` accepts (``interrupted`` is only ever set by a reopen).
 OUTCOMES = ("completed", "failed", "abandoned", "invalid")
-#: Peak |e_y| assumed for a completed lap told without one (see :meth:`Session.feasibility_data`).
-HALF_LIMIT = FAIL_E_Y / 2
 OPEN_STATUSES = ("pending", "running")
 _TERM_NAMES = ("e_y_rms", "e_psi_rms", "ddelta_rms")
 
@@ -439,8 +436,7 @@ class Session:
 
     def feasibility_data(self) -> tuple[np.ndarray, np.ndarray]:
         """g = log(limit usage) of every LF point and of the HF rows of :meth:`training_data`,
-        in the same order (what failure-aware proposals model, :mod:`tuner.feasibility`). A
-        completed lap told without its peak |e_y| counts as halfway to the limit."""
+        in the same order (what failure-aware proposals model, :mod:`tuner.feasibility`)."""
         lf = self._db.execute(
             "SELECT completed, terms FROM lf_points ORDER BY idx").fetchall()
         peak_lf = [json.loads(r["terms"]).get("max_abs_e_y") for r in lf]
@@ -448,13 +444,9 @@ class Session:
             "SELECT status, max_abs_e_y FROM trials WHERE status IN ('completed', 'failed') "
             "ORDER BY number"
         ).fetchall()
-
-        def target(peaks: list[Any], done: list[bool]) -> np.ndarray:
-            e = np.array([HALF_LIMIT if v is None else float(v) for v in peaks], dtype=float)
-            return feasibility_target(np.nan_to_num(e, nan=HALF_LIMIT), done, FAIL_E_Y)
-
-        return (target(peak_lf, [bool(r["completed"]) for r in lf]),
-                target([r["max_abs_e_y"] for r in hf], [r["status"] == "completed" for r in hf]))
+        return (feasibility_target(peak_lf, [bool(r["completed"]) for r in lf]),
+                feasibility_target([r["max_abs_e_y"] for r in hf],
+                                   [r["status"] == "completed" for r in hf]))
 
     def propose(self) -> Trial:
         """The next θ to drive, committed as ``pending`` before it is returned.

@@ -33,7 +33,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="aware (default): proposals weigh LogEI by P(lap completes) and need "
                    "P >= --p-min; fixed: the paper's fixed failure cost only (a new session "
                    "only; a resumed one keeps its own)")
-    p.add_argument("--p-min", type=probability, default=None,
+    p.add_argument("--p-min", type=probability, default=DEFAULT_P_MIN,
                    help=f"least P(complete) of a failure-aware proposal (default {DEFAULT_P_MIN})")
     p.add_argument("--json", action="store_true", help="print summary.json")
     p.set_defaults(func=run)

@@ -45,7 +45,6 @@ def bo_trial(
     seed: int,
     prior: str = "auto",
     G_lf: np.ndarray | None = None,
-    fail_e_y: float = 3.0,
 ) -> Trial:
     """One BO run: the initial HF points, then proposals until n_hf HF evaluations."""
     from tuner.feasibility import feasibility_target
@@ -60,7 +59,7 @@ def bo_trial(
         out = hf_lap(theta)
         done = np.asarray(out["completed"], dtype=bool)
         return (np.asarray(out["cost"], dtype=float), done,
-                feasibility_target(out["max_abs_e_y"], done, fail_e_y))
+                feasibility_target(out["max_abs_e_y"], done))
 
     X = np.array(X_init, dtype=float)
     Y, done, G = lap(X)
@@ -95,7 +94,6 @@ def regret_study(
     progress: Callable[[str], None] | None = None,
     prior: str = "auto",
     G_lf: np.ndarray | None = None,
-    fail_e_y: float = 3.0,
 ) -> dict[str, Any]:
     """{method: [[regret after 1..n_hf] per trial]} plus timing and failed proposals, for one LF
     data set."""
@@ -103,11 +101,11 @@ def regret_study(
 
     with single_threaded():
         return _regret_study(hf_lap, X_lf, Y_lf, j_star, methods, trials, n_init, n_hf, seed,
-                             progress, prior, G_lf, fail_e_y)
+                             progress, prior, G_lf)
 
 
 def _regret_study(hf_lap, X_lf, Y_lf, j_star, methods, trials, n_init, n_hf, seed, progress,
-                  prior, G_lf, fail_e_y) -> dict[str, Any]:
+                  prior, G_lf) -> dict[str, Any]:
     d = X_lf.shape[1]
     out: dict[str, Any] = {m: [] for m in methods}
     timing: dict[str, list[float]] = {m: [] for m in methods}
@@ -115,7 +113,7 @@ def _regret_study(hf_lap, X_lf, Y_lf, j_star, methods, trials, n_init, n_hf, see
     for t in range(trials):
         X_init = np.random.default_rng(seed + t).random((n_init, d))
         for m in methods:
-            tr = bo_trial(m, hf_lap, X_lf, Y_lf, X_init, n_hf, seed + t, prior, G_lf, fail_e_y)
+            tr = bo_trial(m, hf_lap, X_lf, Y_lf, X_init, n_hf, seed + t, prior, G_lf)
             out[m].append(simple_regret(tr.Y, j_star))
             timing[m].extend(tr.seconds)
             failures[m].append(int(np.sum(~tr.completed[n_init:])))

@@ -77,7 +77,6 @@ def _names(text: str, what: str) -> list[str]:
 
 
 def run(args: argparse.Namespace) -> int:
-    from dbc.lap_contract import FAIL_E_Y
     from hil_bridge.cliargs import check_scenario
     from hil_bridge.sim_objective import sim_objective
     from tuner.bench.regret import LABELS, METHODS, regret_study, summarise
@@ -116,11 +115,11 @@ def run(args: argparse.Namespace) -> int:
             if "max_abs_e_y" not in lf.terms:
                 raise UserError(f"failure-aware methods: the LF set of {s} has no max_abs_e_y "
                                 "(re-run stage 1)")
-            G_lf = feasibility_target(lf.terms["max_abs_e_y"], lf.completed, FAIL_E_Y)
+            G_lf = feasibility_target(lf.terms["max_abs_e_y"], lf.completed)
         res = regret_study(hf, lf.theta, lf.cost, j_star, methods=todo, trials=args.trials,
                            n_init=args.n_init, n_hf=args.n_hf, seed=args.seed,
                            progress=lambda msg: print("  " + msg, file=sys.stderr, flush=True),
-                           prior=args.prior, G_lf=G_lf, fail_e_y=FAIL_E_Y)
+                           prior=args.prior, G_lf=G_lf)
         failed = res.pop("_failures")
         if "sfgp" in methods:
             shared_sfgp = ((res["sfgp"], failed["sfgp"]) if shared_sfgp is None
