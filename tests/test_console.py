@@ -23,9 +23,9 @@ from scipy.stats import qmc
 from dbc import LapCommand, load_database, quantise, set_crc
 from dbc.theta import to_physical
 from hil_bridge.console import ConsoleApp
-from hil_bridge.console.app import lap_picture
+from hil_bridge.console.app import STATUS_REFRESH_S, lap_picture
 from hil_bridge.console.screens import ConfirmWriteScreen, NoteScreen, QuestionScreen
-from hil_bridge.console.widgets import HistoryTable, LapView, ProposalPanel, StatusBar
+from hil_bridge.console.widgets import EcuPanel, HistoryTable, LapView, ProposalPanel, StatusBar
 from hil_bridge.recorder import Sample
 from hil_bridge.sim_objective import sim_objective
 from sim_ecu.lap import simulate_laps
@@ -155,6 +155,21 @@ async def test_one_stage2_iteration_against_the_simulated_car(session_path: Path
     assert sim.completed[0]
     assert t.cost == pytest.approx(float(sim.cost[0]), rel=1e-3)
     assert f"{t.cost:.4f}" in rows[-1][3]
+
+
+async def test_a_refresh_that_finds_the_main_screen_half_gone_is_not_an_error(
+        session_path: Path) -> None:
+    """At exit the timers outlive the screen's children by a frame; CI once failed on that."""
+    app = ConsoleApp(session_path, time_scale=FAST, car_options=RELAXED_CAR)
+    async with app.run_test(size=SIZE) as pilot:
+        await connected(pilot, app)
+        for kind in (LapView, StatusBar, EcuPanel, ProposalPanel):
+            await app.main.query_one(kind).remove()
+        app._samples_drawn = -1  # the live timer's next tick redraws the lap view
+        app.show_lap(), app.show_status(), app.show_ecu(), app.refresh_session_view()
+        await pilot.pause(2 * STATUS_REFRESH_S)
+        assert app.is_running
+    # run_test re-raises here what a timer callback raised
 
 
 @pytest.mark.parametrize("key", ["f", "d"])

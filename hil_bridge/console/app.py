@@ -19,12 +19,15 @@ import math
 from collections.abc import Callable, Mapping
 from contextlib import ExitStack, suppress
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any, ClassVar, TypeVar
 
 import numpy as np
 from rich.text import Text
 from textual.app import App
 from textual.binding import Binding
+from textual.css.query import NoMatches
+from textual.widget import Widget
+from textual.widgets import Static
 from textual.worker import WorkerCancelled, WorkerFailed
 
 from dbc.lap_contract import DT
@@ -54,6 +57,8 @@ from hil_bridge.recorder import Sample
 from hil_bridge.sim_objective import LF_SCENARIO
 from tuner.objective import cost_terms
 from tuner.session import Session, SessionConfig, SessionError, Trial
+
+W = TypeVar("W", bound=Widget)
 
 LIVE_REFRESH_S = 0.25  # live lap view; plotext renders in Python, so not faster
 STATUS_REFRESH_S = 0.5
@@ -219,8 +224,9 @@ class ConsoleApp(App):
         self.refresh_session_view()
         self.show_lap()
         self.show_ecu()
-        self.set_interval(LIVE_REFRESH_S, self._refresh_live)
-        self.set_interval(STATUS_REFRESH_S, self.show_status)
+        assert self.main is not None
+        self.main.set_interval(LIVE_REFRESH_S, self._refresh_live)
+        self.main.set_interval(STATUS_REFRESH_S, self.show_status)
         self.run_worker(self._connect(), name="connect", group="bus")
 
     async def _connect(self) -> None:
@@ -593,14 +599,32 @@ class ConsoleApp(App):
         self.notify(message, severity="error", timeout=8)
         self.show_status()
 
+    def _on_main(self, kind: type[W], selector: str | None = None) -> W | None:
+        """The main screen's widget, or None while that screen is not composed.
+
+        Timers and workers outlive the screen's children by a frame at start-up and at exit;
+        a refresh that lands then has nothing to draw, which is not an error.
+        """
+        if self.main is None:
+            return None
+        try:
+            return self.main.query_one(selector or kind, kind)
+        except NoMatches:
+            return None
+
     def refresh_session_view(self) -> None:
-        if self.main is None or self.session is None:
+        if self.session is None:
+            return
+        panel, table, plot = (self._on_main(ProposalPanel), self._on_main(HistoryTable),
+                              self._on_main(CostPlot))
+        best_box = self._on_main(Static, "#best")
+        if panel is None or table is None or plot is None or best_box is None:
             return
         trials = self.session.trials()
         best = self.session.best()
-        self.main.query_one(ProposalPanel).show(self.trial)
-        self.main.query_one(HistoryTable).show(trials, None if best is None else best.number)
-        self.main.query_one(CostPlot).show(trials, self.session.config.failure_cost)
+        panel.show(self.trial)
+        table.show(trials, None if best is None else best.number)
+        plot.show(trials, self.session.config.failure_cost)
         lf = self.session.lf_summary()
         best_text = Text.assemble(
             ("best so far  ", "bold"),
@@ -610,7 +634,7 @@ class ConsoleApp(App):
             "–" if lf is None else f"J = {lf['best_cost']:.4f} ({lf['n']} LF runs, "
             f"{lf['n_failed']} failed)",
         )
-        self.main.query_one("#best").update(best_text)
+        best_box.update(best_text)
         self.show_ecu()
         self.refresh_bindings()
 
@@ -631,17 +655,18 @@ class ConsoleApp(App):
         return f"set {active}, not written by this console (values not known here)", None
 
     def show_ecu(self) -> None:
-        if self.main is None:
+        panel = self._on_main(EcuPanel)
+        if panel is None:
             return
         busy = f"  [{self.busy}…]" if self.busy else ""
-        self.main.query_one(EcuPanel).show(ecu_set=self.ecu_set()[0], ack=self.ack_text,
+        panel.show(ecu_set=self.ecu_set()[0], ack=self.ack_text,
                                            lap_state=Text.assemble(self.lap_text, busy))
 
     def show_lap(self) -> None:
-        if self.main is None or self.session is None:
+        view = self._on_main(LapView)
+        if view is None or self.session is None:
             return
-        pic = lap_picture(list(self.samples), self.session.config.weights)
-        self.main.query_one(LapView).show(pic)
+        view.show(lap_picture(list(self.samples), self.session.config.weights))
 
     def _refresh_live(self) -> None:
         if not self.live_updates or len(self.samples) == self._samples_drawn:
@@ -671,9 +696,10 @@ class ConsoleApp(App):
         return Text.assemble(*parts)
 
     def show_status(self) -> None:
-        if self.main is None or not self.live_updates:
+        bar = self._on_main(StatusBar)
+        if bar is None or not self.live_updates:
             return
-        self.main.query_one(StatusBar).show(self.status_text())
+        bar.show(self.status_text())
 
 
 #: DecodeStats fields that count frames the codec dropped.
