@@ -600,12 +600,15 @@ class ConsoleApp(App):
         self.show_status()
 
     def _on_main(self, kind: type[W], selector: str | None = None) -> W | None:
-        """The main screen's widget, or None while that screen is not composed.
+        """The main screen's widget, or None while that screen is not composed or the app is
+        closing.
 
-        Timers and workers outlive the screen's children by a frame at start-up and at exit;
-        a refresh that lands then has nothing to draw, which is not an error.
+        Timers and workers outlive the screen's children by a frame at start-up and at exit
+        (Textual prunes a closing app's widgets from the leaves up, so a widget found then may
+        already have lost its own children); a refresh that lands then has nothing to draw,
+        which is not an error.
         """
-        if self.main is None:
+        if self.main is None or not self.is_running:
             return None
         try:
             return self.main.query_one(selector or kind, kind)
@@ -660,7 +663,7 @@ class ConsoleApp(App):
             return
         busy = f"  [{self.busy}…]" if self.busy else ""
         panel.show(ecu_set=self.ecu_set()[0], ack=self.ack_text,
-                                           lap_state=Text.assemble(self.lap_text, busy))
+                   lap_state=Text.assemble(self.lap_text, busy))
 
     def show_lap(self) -> None:
         view = self._on_main(LapView)
