@@ -7,7 +7,9 @@ the same scrambled-Sobol θ on both and reports:
 
 - over θ that complete on both: the offset of g (car minus simulation), its spread about the
   offset, and the lengthscales of a GP fitted to it (normalised θ);
-- over θ that complete in the simulation, by the simulation's g: how often the car fails.
+- over θ that complete in the simulation, by the simulation's g: how often the car fails;
+- over the same θ, how well each metric of the simulated lap tells the θ that fail on the car
+  (ROC AUC: 0.5 is blind, 1 separates them).
 
     .venv/bin/python bench/sim_to_car.py [--n 1024] [--out bench/results/sim_to_car.json]
 """
@@ -28,6 +30,17 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 PAIRS = (("study1", "nominal"), ("study2", "nominal"), ("study3", "nominal"),
          ("D+5%", "nominal"), ("D+10%", "nominal"), ("nominal", "test-vehicle"))
 G_BINS = (-5.0, -2.5, -2.0, -1.5, -1.0, -0.5, 0.0)
+METRICS = ("max_abs_e_y", "e_y_rms", "e_psi_rms", "ddelta_rms", "cost")
+
+
+def auc(score: np.ndarray, positive: np.ndarray) -> float:
+    """P(score of a positive > score of a negative), ties counted half (Mann-Whitney)."""
+    from scipy.stats import rankdata
+
+    r = rankdata(score)
+    n1 = int(positive.sum())
+    n0 = len(positive) - n1
+    return float((r[positive].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
 
 
 def main() -> int:
@@ -46,13 +59,13 @@ def main() -> int:
     from tuner.feasibility import feasibility_target
 
     theta = qmc.Sobol(6, scramble=True, seed=7).random(args.n)
-    laps: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    laps: dict = {}
 
     def g(name: str) -> tuple[np.ndarray, np.ndarray]:
         if name not in laps:
-            r = simulate_scenario(theta, name)
-            laps[name] = feasibility_target(r.max_abs_e_y, r.completed), np.asarray(r.completed)
-        return laps[name]
+            laps[name] = simulate_scenario(theta, name)
+        r = laps[name]
+        return feasibility_target(r.max_abs_e_y, r.completed), np.asarray(r.completed)
 
     out = {"n": args.n, "pairs": {}}
     for sim, car in PAIRS:
@@ -74,10 +87,14 @@ def main() -> int:
                "offset": float(d.mean()), "spread_sd": float(d.std()),
                "lengthscales": [round(float(v), 3) for v in gp.covar_module.lengthscale.detach().reshape(-1)],
                "car_fails_where_sim_completes": float(np.mean(~c_c[c_s])),
-               "by_sim_g": bins}
+               "by_sim_g": bins,
+               "auc_car_fails_by_sim_metric": {
+                   k: auc(np.asarray(getattr(laps[sim], k))[c_s], ~c_c[c_s]) for k in METRICS}}
         out["pairs"][f"{sim} -> {car}"] = row
         print(f"{sim:>8s} -> {car:12s} offset {row['offset']:+.2f} spread {row['spread_sd']:.2f} "
-              f"fails where sim completes {row['car_fails_where_sim_completes']:.2f}", flush=True)
+              f"fails where sim completes {row['car_fails_where_sim_completes']:.2f}, AUC "
+              + " ".join(f"{k} {v:.2f}" for k, v in row["auc_car_fails_by_sim_metric"].items()),
+              flush=True)
     args.out.write_text(json.dumps(out, indent=2) + "\n")
     print(f"wrote {args.out}")
     return 0
