@@ -34,69 +34,77 @@ METRICS = ("max_abs_e_y", "e_y_rms", "e_psi_rms", "ddelta_rms", "cost")
 
 
 def auc(score: np.ndarray, positive: np.ndarray) -> float:
-    """P(score of a positive > score of a negative), ties counted half (Mann-Whitney)."""
-    from scipy.stats import rankdata
+    """ROC AUC: P(a positive scores above a negative), ties half (the Mann–Whitney U)."""
+    from scipy.stats import mannwhitneyu
 
-    r = rankdata(score)
-    n1 = int(positive.sum())
-    n0 = len(positive) - n1
-    return float((r[positive].sum() - n1 * (n1 + 1) / 2) / (n1 * n0))
+    u = mannwhitneyu(score[positive], score[~positive]).statistic
+    return float(u / (positive.sum() * (~positive).sum()))
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--n", type=int, default=1024, help="θ per scenario (Sobol, seed 7)")
-    ap.add_argument("--out", type=Path, default=Path("bench/results/sim_to_car.json"))
-    args = ap.parse_args()
-
+def discrepancy_lengthscales(theta: np.ndarray, d: np.ndarray) -> list[float]:
+    """ARD lengthscales of a GP fitted to the car-minus-simulation g (at most 300 points)."""
     import torch
     from botorch.fit import fit_gpytorch_mll
     from botorch.models import SingleTaskGP
     from gpytorch.mlls import ExactMarginalLogLikelihood
+
+    gp = SingleTaskGP(torch.tensor(theta[:300]), torch.tensor(d[:300, None]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        fit_gpytorch_mll(ExactMarginalLogLikelihood(gp.likelihood, gp))
+    return [round(float(v), 3) for v in gp.covar_module.lengthscale.detach().reshape(-1)]
+
+
+def main() -> int:
+    from dbc.argtypes import int_at_least
+    from hil_bridge.cliargs import writable_path
+    from hil_bridge.errors import UserError
+
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--n", type=int_at_least(16), default=1024,
+                    help="θ per scenario (Sobol, seed 7)")
+    ap.add_argument("--out", default="bench/results/sim_to_car.json")
+    args = ap.parse_args()
+    try:
+        out_path = writable_path(args.out, "--out")  # before the work, not after
+    except UserError as exc:
+        ap.error(str(exc))
+
     from scipy.stats import qmc
 
     from sim_ecu.lap import simulate_scenario
     from tuner.feasibility import feasibility_target
 
     theta = qmc.Sobol(6, scramble=True, seed=7).random(args.n)
-    laps: dict = {}
+    laps = {name: simulate_scenario(theta, name) for name in dict.fromkeys(sum(PAIRS, ()))}
+    done = {name: np.asarray(r.completed) for name, r in laps.items()}
+    g = {name: feasibility_target(r.max_abs_e_y, done[name]) for name, r in laps.items()}
 
-    def g(name: str) -> tuple[np.ndarray, np.ndarray]:
-        if name not in laps:
-            laps[name] = simulate_scenario(theta, name)
-        r = laps[name]
-        return feasibility_target(r.max_abs_e_y, r.completed), np.asarray(r.completed)
-
-    out = {"n": args.n, "pairs": {}}
+    out: dict = {"n": args.n, "pairs": {}}
     for sim, car in PAIRS:
-        (g_s, c_s), (g_c, c_c) = g(sim), g(car)
+        c_s, c_c = done[sim], done[car]
         both = c_s & c_c
-        d = g_c[both] - g_s[both]
-        X = torch.tensor(theta[both][:300])
-        Y = torch.tensor(d[:300, None])
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            gp = SingleTaskGP(X, Y)
-            fit_gpytorch_mll(ExactMarginalLogLikelihood(gp.likelihood, gp))
+        d = g[car][both] - g[sim][both]
         bins = []
         for lo, hi in itertools.pairwise(G_BINS):
-            m = c_s & (g_s >= lo) & (g_s < hi)
+            m = c_s & (g[sim] >= lo) & (g[sim] < hi)
             bins.append({"g": [lo, hi], "n": int(m.sum()),
                          "car_fails": None if not m.any() else float(np.mean(~c_c[m]))})
+        fails = ~c_c[c_s]
         row = {"complete_both": float(both.mean()),
                "offset": float(d.mean()), "spread_sd": float(d.std()),
-               "lengthscales": [round(float(v), 3) for v in gp.covar_module.lengthscale.detach().reshape(-1)],
-               "car_fails_where_sim_completes": float(np.mean(~c_c[c_s])),
+               "lengthscales": discrepancy_lengthscales(theta[both], d),
+               "car_fails_where_sim_completes": float(np.mean(fails)),
                "by_sim_g": bins,
                "auc_car_fails_by_sim_metric": {
-                   k: auc(np.asarray(getattr(laps[sim], k))[c_s], ~c_c[c_s]) for k in METRICS}}
+                   k: auc(np.asarray(getattr(laps[sim], k))[c_s], fails) for k in METRICS}}
         out["pairs"][f"{sim} -> {car}"] = row
+        aucs = " ".join(f"{k} {v:.2f}" for k, v in row["auc_car_fails_by_sim_metric"].items())
         print(f"{sim:>8s} -> {car:12s} offset {row['offset']:+.2f} spread {row['spread_sd']:.2f} "
-              f"fails where sim completes {row['car_fails_where_sim_completes']:.2f}, AUC "
-              + " ".join(f"{k} {v:.2f}" for k, v in row["auc_car_fails_by_sim_metric"].items()),
+              f"fails where sim completes {row['car_fails_where_sim_completes']:.2f}, AUC {aucs}",
               flush=True)
-    args.out.write_text(json.dumps(out, indent=2) + "\n")
-    print(f"wrote {args.out}")
+    out_path.write_text(json.dumps(out, indent=2) + "\n")
+    print(f"wrote {out_path}")
     return 0
 
 

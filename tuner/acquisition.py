@@ -105,18 +105,27 @@ class FailureAware(AcquisitionFunction):
                  p_min: float, weigh: bool = True) -> None:
         super().__init__(model=base.model)
         self.base, self.weigh = base, weigh
-        self.feasibility = [feasibility] if isinstance(feasibility, Model) else list(feasibility)
+        self.feasibility = _as_models(feasibility)
         self.log_p_min = float(np.log(p_min))
 
     def log_p_complete(self, X: Tensor) -> Tensor:
-        """The smallest log P(complete) of the feasibility models (each must agree)."""
-        return torch.stack([_log_p_complete(m, X) for m in self.feasibility]).amin(dim=0)
+        return min_log_p_complete(self.feasibility, X)
 
     def forward(self, X: Tensor) -> Tensor:
         log_p = self.log_p_complete(X)
         shortfall = torch.clamp(self.log_p_min - log_p, min=0.0)
         value = self.base(X) - P_MIN_PENALTY * shortfall
         return value + log_p if self.weigh else value
+
+
+def _as_models(feasibility: Model | Sequence[Model]) -> list[Model]:
+    return [feasibility] if isinstance(feasibility, Model) else list(feasibility)
+
+
+def min_log_p_complete(models: Sequence[Model], X: Tensor) -> Tensor:
+    """The smallest log P(complete) of the feasibility models (each must agree), one value per
+    q = 1 batch."""
+    return torch.stack([_log_p_complete(m, X) for m in models]).amin(dim=0)
 
 
 def _log_p_complete(model: Model, X: Tensor) -> Tensor:
@@ -129,10 +138,9 @@ def _log_p_complete(model: Model, X: Tensor) -> Tensor:
 
 def p_complete(feasibility: Model | Sequence[Model], theta: np.ndarray) -> float:
     """P(complete) at one θ under feasibility models of g = log(limit usage) (the smallest)."""
-    models = [feasibility] if isinstance(feasibility, Model) else list(feasibility)
     x = torch.as_tensor(theta, dtype=torch.float64).reshape(1, 1, -1)
     with torch.no_grad():
-        return float(min(_log_p_complete(m, x).exp().item() for m in models))
+        return float(min_log_p_complete(_as_models(feasibility), x).exp())
 
 
 def unit_bounds(d: int) -> Tensor:
