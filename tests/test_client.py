@@ -203,7 +203,10 @@ async def test_abort_mid_lap_is_on_the_bus_at_once_and_ends_the_lap():
     assert len(aborts) == 1
     latency = aborts[0][0] - called[0]
     print(f"abort: frame seen by an independent node {latency * 1e3:.2f} ms after the call")
-    assert latency < 0.020
+    # "at once": sent by the call itself, not on a later tick (the heartbeat watchdog is 200 ms).
+    # The bound leaves room for a loaded CI host (26 ms seen beside a benchmark); the latency
+    # itself is measured by `hil-tune bench bridge` (0.67 ms).
+    assert latency < 0.1
     assert 100 <= result.n_samples < 130  # telemetry stopped right after the abort
     assert car.ecu.stats.last_lap_samples < 130
 

@@ -172,6 +172,19 @@ async def test_a_refresh_that_finds_the_main_screen_half_gone_is_not_an_error(
     # run_test re-raises here what a timer callback raised
 
 
+async def test_the_main_screen_ready_step_after_the_app_closed_does_nothing(
+        session_path: Path) -> None:
+    """The main screen's set-up runs after a refresh; CI once saw it land on a closing app and
+    fail in the header's title watcher."""
+    app = ConsoleApp(session_path, time_scale=FAST, car_options=RELAXED_CAR)
+    async with app.run_test(size=SIZE) as pilot:
+        await connected(pilot, app)
+        title = app.sub_title
+    app.sub_title = "unchanged"
+    app._main_ready()  # as the refresh callback that lands after the exit
+    assert app.sub_title == "unchanged" and title
+
+
 @pytest.mark.parametrize("key", ["f", "d"])
 async def test_abort_mid_lap_then_failure_or_discard(session_path: Path, key: str) -> None:
     app = ConsoleApp(session_path, time_scale=2.0, car_options=RELAXED_CAR)

@@ -216,6 +216,8 @@ class ConsoleApp(App):
         self.call_after_refresh(self._main_ready)
 
     def _main_ready(self) -> None:
+        if not self.is_running:  # the refresh it waited for came as the app closed
+            return
         assert self.session is not None
         self.sub_title = f"{self.session_path.name}  —  {session_config_text(self.session.config)}"
         open_trial = next((t for t in self.session.trials() if t.status in ("pending", "running")),
