@@ -82,7 +82,8 @@ from hil_bridge.recorder import (
 
 #: No telemetry and no LAP_STATUS for this long during a lap: the ECU is taken for dead.
 ECU_SILENCE_S = 1.0
-#: After the bridge saw |e_y| beyond the limit, how long it waits for the ECU's FAILED status.
+#: After the bridge saw a sample beyond a deviation limit (|e_y| or |e_ψ|), how long it waits for
+#: the ECU's FAILED status.
 FAILURE_GRACE_S = 0.3
 #: After an abort, how long the lap waits for the ECU to confirm ABORTED.
 ABORT_CONFIRM_S = 0.5
@@ -800,12 +801,8 @@ class EcuClient:
         self._check_abort(lap, now)
         if lap.failure_deadline is not None and now > lap.failure_deadline:
             self._safe_abort(AbortReason.TOOL_SAFETY)
-            k, e_y = lap.recorder.failure or (-1, float("nan"))
-            lap.finish(_End(
-                "failed", f"DEVIATION_LIMIT (bridge: |e_y| = {abs(e_y):.3f} m at k = {k}; "
-                "no FAILED status from the ECU, lap aborted)",
-                (k + 1) * lap.recorder.dt,
-            ))
+            failure = lap.recorder.failure  # set with the deadline
+            lap.finish(_End("failed", failure.reason(aborted=True), (failure.k + 1) * lap.recorder.dt))
         elif now - lap.last_rx > ECU_SILENCE_S:
             self._safe_abort(AbortReason.TOOL_ERROR)
             lap.finish(_End("error", f"ECU silent for more than {ECU_SILENCE_S:g} s"))

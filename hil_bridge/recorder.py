@@ -11,8 +11,9 @@ carrying the ECU's 16-bit ``sample_counter``. The recorder
   out-of-order arrivals, frames outside the lap's counter window ("stray": before its start,
   beyond ``max_samples``, or more than ``max_jump`` samples ahead of the newest sample — one
   CRC-valid frame with a wild counter must not grow the lap to millions of samples);
-- watches for the deviation limit itself (|e_y| > 3 m): the bridge must not depend on the ECU's
-  status frame to know a lap failed;
+- watches for the deviation limits itself (|e_y| > 3 m or |e_ψ| > 0.12 rad, the one check
+  :func:`dbc.lap_contract.limit_crossed`): the bridge must not depend on the ECU's status frame
+  to know a lap failed;
 - scores a completed lap with the one cost function, :func:`tuner.objective.cost_terms`, over the
   ordered complete samples 0 … N−1. A lap that lost more than ``max_lost`` samples is "invalid":
   it is reported with its statistics but gets no J, so the model never learns from a lap whose
@@ -25,12 +26,22 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
-from dbc import DecodeStats
-from dbc.lap_contract import DT, FAIL_E_Y, PROGRESS, SAMPLE_COUNTER_MODULO, STEER, TRACKING
+from dbc import DecodeStats, LapReason
+from dbc.lap_contract import (
+    DT,
+    FAIL_E_PSI,
+    FAIL_E_Y,
+    LIMIT_UNITS,
+    PROGRESS,
+    SAMPLE_COUNTER_MODULO,
+    STEER,
+    TRACKING,
+    limit_crossed,
+)
 from tuner.objective import DEFAULT_WEIGHTS, cost_terms
 
 #: Every status a lap result can have.
@@ -59,6 +70,29 @@ class Sample:
     progress: float
     speed: float
     timestamp: float  # arrival of its last frame (receive clock), for live views only
+
+
+class LimitCrossing(NamedTuple):
+    """The first sample of a lap beyond a deviation limit, as the bridge saw it."""
+
+    k: int
+    e_y: float
+    e_psi: float
+    limit: str  # "e_y" or "e_psi": which limit it crossed (dbc.lap_contract.limit_crossed)
+
+    @property
+    def value(self) -> float:
+        """The measured value beyond its limit (e_y in m or e_psi in rad)."""
+        return self.e_y if self.limit == "e_y" else self.e_psi
+
+    def describe(self) -> str:
+        """``|e_y| = 3.200 m at k = 12`` / ``|e_psi| = 0.130 rad at k = 12``."""
+        return f"|{self.limit}| = {abs(self.value):.3f} {LIMIT_UNITS[self.limit]} at k = {self.k}"
+
+    def reason(self, *, aborted: bool = False) -> str:
+        """The failed lap's reason; ``aborted``: the bridge had to abort it (TOOL_SAFETY)."""
+        tail = "; no FAILED status from the ECU, lap aborted" if aborted else ""
+        return f"DEVIATION_LIMIT (bridge: {self.describe()}{tail})"
 
 
 @dataclass(frozen=True)
@@ -148,6 +182,7 @@ class LapRecorder:
         dt: float = DT,
         weights: tuple[float, float, float] = DEFAULT_WEIGHTS,
         fail_e_y: float = FAIL_E_Y,
+        fail_e_psi: float = FAIL_E_PSI,
         max_samples: int = MAX_LAP_SAMPLES,
         max_jump: int = MAX_JUMP_SAMPLES,
     ) -> None:
@@ -162,14 +197,14 @@ class LapRecorder:
         self.max_lost = int(max_lost)
         self.dt = dt
         self.weights = weights
-        self.fail_e_y = fail_e_y
+        self.fail_e_y, self.fail_e_psi = fail_e_y, fail_e_psi
         self._tracking: dict[int, tuple[float, float]] = {}
         self._steer: dict[int, float] = {}
         self._progress: dict[int, tuple[float, float]] = {}
         self._last_k = {TRACKING: -1, STEER: -1, PROGRESS: -1}
         self._top = -1  # highest unwrapped k seen, any message
         self._frames = self._duplicated = self._out_of_order = self._stray = 0
-        self._failure: tuple[int, float] | None = None
+        self._failure: LimitCrossing | None = None
         self._max_abs_e_y: float | None = None
 
     # -- feeding --------------------------------------------------------------------------
@@ -196,9 +231,9 @@ class LapRecorder:
             self._last_k[name] = k
         self._top = max(self._top, k)
         if name == TRACKING:
-            e_y = float(signals["e_y"])
-            store[k] = (e_y, float(signals["e_psi"]))
-            self._watch(k, e_y)
+            e_y, e_psi = float(signals["e_y"]), float(signals["e_psi"])
+            store[k] = (e_y, e_psi)
+            self._watch(k, e_y, e_psi)
         elif name == STEER:
             store[k] = float(signals["delta"])
         else:
@@ -213,12 +248,14 @@ class LapRecorder:
             step -= SAMPLE_COUNTER_MODULO
         return ref + step
 
-    def _watch(self, k: int, e_y: float) -> None:
+    def _watch(self, k: int, e_y: float, e_psi: float) -> None:
         a = abs(e_y)
         if self._max_abs_e_y is None or a > self._max_abs_e_y:
             self._max_abs_e_y = a
-        if a > self.fail_e_y and (self._failure is None or k < self._failure[0]):
-            self._failure = (k, e_y)
+        if self._failure is None or k < self._failure.k:
+            crossed = limit_crossed(e_y, e_psi, self.fail_e_y, self.fail_e_psi)
+            if crossed is not None:
+                self._failure = LimitCrossing(k, e_y, e_psi, crossed)
 
     def _complete(self, k: int, timestamp: float) -> Sample | None:
         if k not in self._tracking or k not in self._steer or k not in self._progress:
@@ -230,8 +267,8 @@ class LapRecorder:
     # -- state ----------------------------------------------------------------------------
 
     @property
-    def failure(self) -> tuple[int, float] | None:
-        """(k, e_y) of the first sample beyond the deviation limit, or None."""
+    def failure(self) -> LimitCrossing | None:
+        """The first sample (lowest k) beyond a deviation limit — |e_y| or |e_ψ| — or None."""
         return self._failure
 
     @property
@@ -261,15 +298,19 @@ class LapRecorder:
     ) -> LapResult:
         """The lap's result given how it ended (``status`` as the ECU or the client saw it).
 
-        A "completed" lap becomes "failed" if a sample exceeded the deviation limit, and
-        "invalid" if more than ``max_lost`` samples are missing or fewer than 3 are complete.
+        A "completed" lap becomes "failed" if a sample exceeded a deviation limit (so does one
+        "aborted" with reason TOOL_SAFETY: the bridge's own abort after it saw that, as a replayed
+        log shows it), and "invalid" if more than ``max_lost`` samples are missing or fewer than 3
+        are complete.
         ``decode_stats`` is what the codec counted during this lap (:func:`decode_stats_delta`).
         """
         if status not in LAP_STATUSES:
             raise ValueError(f"unknown lap status {status!r}; one of {', '.join(LAP_STATUSES)}")
-        if status == "completed" and self._failure is not None:
-            k, e_y = self._failure
-            status, reason = "failed", f"DEVIATION_LIMIT (bridge: |e_y| = {abs(e_y):.3f} m at k = {k})"
+        if self._failure is not None:
+            if status == "completed":
+                status, reason = "failed", self._failure.reason()
+            elif status == "aborted" and reason == LapReason.TOOL_SAFETY.name:
+                status, reason = "failed", self._failure.reason(aborted=True)
         n_expected = self.expected_samples(status, lap_time)
         ks = self._complete_ks(n_expected)
         lost = n_expected - len(ks)

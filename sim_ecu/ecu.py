@@ -139,8 +139,9 @@ class SimEcu:
     ``bus``: a python-can bus the caller owns; or ``interface``/``channel`` (+ ``bus_kwargs``) to
     open one the ECU owns and shuts down. ``time_scale``: 1 = real time, > 1 faster, 0 = as fast
     as possible. ``heartbeat_timeout``: seconds of missing HB_TOOL before the fallback.
-    ``setup``: the lap's track, plan, controller settings and the ECU's own deviation limit
-    (``fail_e_y``; a test sets it beyond 3 m to emulate an ECU that does not enforce it).
+    ``setup``: the lap's track, plan, controller settings and the ECU's own deviation limits
+    (``fail_e_y``, ``fail_e_psi``: a lap beyond either ends FAILED with DEVIATION_LIMIT; a test
+    sets them out of reach to emulate an ECU that does not enforce them).
     """
 
     def __init__(
@@ -555,10 +556,10 @@ class SimEcu:
         if lap.outcome is not None:
             if lap.outcome == "completed":
                 self._end_lap(LapState.COMPLETED, LapReason.NONE)
-            elif sample is not None and abs(sample.e_y) > self._setup.fail_e_y:
-                self._end_lap(LapState.FAILED, LapReason.DEVIATION_LIMIT)
-            else:
+            elif lap.failed_on == "time":
                 self._end_lap(LapState.FAILED, LapReason.LAP_TIMEOUT)
+            else:  # either deviation limit, |e_y| or |e_psi| (the DBC's DEVIATION_LIMIT)
+                self._end_lap(LapState.FAILED, LapReason.DEVIATION_LIMIT)
         else:
             self._lap_time = lap.loop.k * self._dt
         return 0.0

@@ -8,8 +8,14 @@ floats, :data:`~sim_ecu.xp.SCALAR`, ~10× faster at n = 1 and what the ECU steps
 - Flying start: the car starts on the start line (mid first straight) exactly on the path, at the
   planned speed, so the lap measures tracking rather than launch.
 - A lap ends *completed* when the matched arc length reaches one lap length, or *failed* as soon as
-  the measured |e_y| exceeds ``fail_e_y`` (3 m) or the lap takes longer than ``max_time_factor``
-  × the planned lap time. A failed lap costs ``failure_cost`` (0.5 in the simulation studies).
+  the measured |e_y| exceeds ``fail_e_y`` (3 m), the measured |e_ψ| exceeds ``fail_e_psi``
+  (0.12 rad, :data:`~dbc.lap_contract.FAIL_E_PSI`: at 40 m/s a car pointing that far off the
+  path drifts sideways at ~4.8 m/s — it is sliding or weaving, and would leave the 3 m corridor
+  within a second; so an oscillating controller fails on a documented criterion instead of
+  completing a lap that costs more than a failed one), or the lap takes longer than
+  ``max_time_factor`` × the planned lap time. Both deviation limits are the rule of
+  :func:`dbc.lap_contract.limit_crossed`, the same check as the bridge's. A failed lap costs
+  ``failure_cost`` (0.5 in the simulation studies).
 - J comes from :func:`tuner.objective.cost_rows` (the batch form of ``cost_terms``) over the
   samples of the lap (k = 0 … N−1, taken at the start of each controller period), from the
   *measured* e_y, e_ψ (what the ECU streams) and the commanded δ.
@@ -24,7 +30,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from dbc.lap_contract import FAIL_E_Y
+from dbc.lap_contract import FAIL_E_PSI, FAIL_E_Y, limit_crossed
 from dbc.theta import validate_theta
 from sim_ecu.controller import (
     ControllerConfig,
@@ -51,6 +57,7 @@ class LapSetup:
     grip_fraction: float = 0.80
     control: ControllerConfig = ControllerConfig()
     fail_e_y: float = FAIL_E_Y
+    fail_e_psi: float = FAIL_E_PSI
     max_time_factor: float = 1.5
 
     def reference(self) -> ReferenceTable:
@@ -307,7 +314,9 @@ class SingleLap:
 
     :meth:`step` returns samples k = 0 … N−1 of the lap, plus the failing sample when the lap
     fails, then ``None``; afterwards ``outcome`` is ``"completed"`` or ``"failed"``,
-    ``n_samples`` is N and ``lap_time`` is set.
+    ``n_samples`` is N and ``lap_time`` is set. A failed lap's ``failed_on`` says why: the
+    deviation limit crossed (``"e_y"`` or ``"e_psi"``, as :func:`~dbc.lap_contract.limit_crossed`
+    names it) or ``"time"`` (the lap time limit).
     """
 
     def __init__(self, theta, params: VehicleParams, effects: PlantEffects = PlantEffects(),
@@ -315,10 +324,12 @@ class SingleLap:
         self.loop = ClosedLoop(np.atleast_2d(theta), params, effects, setup, scalar=True)
         self.length = self.loop.ref.length
         self.outcome: str | None = None
+        self.failed_on: str | None = None
         self.n_samples = 0
         self.lap_time = float("nan")
         self._s_prev = 0.0
-        self._fail_e_y, self._max_steps = setup.fail_e_y, self.loop.max_steps
+        self._fail_e_y, self._fail_e_psi = setup.fail_e_y, setup.fail_e_psi
+        self._max_steps = self.loop.max_steps
 
     @property
     def progress(self) -> float:
@@ -341,8 +352,10 @@ class SingleLap:
             self.lap_time = float(_end_of_lap(k, s, self._s_prev, self.length, loop.cfg.dt))
             return None
         self._s_prev = s
-        if abs(e_y) > self._fail_e_y or k == self._max_steps:
+        crossed = limit_crossed(e_y, e_psi, self._fail_e_y, self._fail_e_psi)
+        if crossed is not None or k == self._max_steps:
             self.outcome, self.n_samples, self.lap_time = "failed", k, k * loop.cfg.dt
+            self.failed_on = crossed or "time"
         return (k, e_y, e_psi, delta, s, v, x, y)
 
 
@@ -364,7 +377,8 @@ def _run_scalar(lap: SingleLap, rec_keys):
 
 def _run_batch(loop: ClosedLoop, rec_keys):
     """Many cars on numpy; cars whose lap has ended are dropped from the arrays."""
-    n, L, fail, dt = loop.n, loop.ref.length, loop.setup.fail_e_y, loop.cfg.dt
+    n, L, dt = loop.n, loop.ref.length, loop.cfg.dt
+    fail, fail_psi = loop.setup.fail_e_y, loop.setup.fail_e_psi
     # [step, car]: written one row per step; only rows 0 … n_samples (incl.) are ever read
     rec = {k: np.empty((loop.max_steps + 1, n)) for k in rec_keys}
     n_samples = np.zeros(n, dtype=int)
@@ -380,7 +394,8 @@ def _run_batch(loop: ClosedLoop, rec_keys):
             rec[key][k, ids] = sample[_COL[key]]
         s_now, abs_e_y = sample[3], np.abs(sample[0])
         done = s_now >= L
-        finished = done | (abs_e_y > fail)
+        # dbc.lap_contract.limit_crossed, for every car at once
+        finished = done | (abs_e_y > fail) | (np.abs(sample[1]) > fail_psi)
         new_max = np.maximum(run_max, abs_e_y)
         if k == loop.max_steps:
             finished[:] = True

@@ -21,7 +21,7 @@ import pytest
 
 from dbc import AbortReason, Codec, LapCommand, LapReason, LapState, NackReason, quantise
 from dbc.envelope import Envelope, EnvelopeError
-from dbc.lap_contract import FAIL_E_Y
+from dbc.lap_contract import FAIL_E_PSI, FAIL_E_Y, limit_crossed
 from dbc.theta import to_normalised, to_physical
 from hil_bridge.client import (
     AckTimeout,
@@ -38,7 +38,8 @@ from sim_ecu.lap import LapSetup, simulate_laps
 from sim_ecu.scenarios import get_scenario
 
 GOOD = [0.5, 0.1, 0.5, 0.5, 0.3, 0.05]  # completes a test-vehicle lap
-FAILING = [0.5] * 6  # leaves the path by > 3 m after about 12.5 s
+FAILING = [0.5] * 6  # weaves: |e_ψ| > 0.12 rad after about 9.3 s (|e_y| < 1 m; > 3 m at 12.5 s)
+DRIFTING = [0.01, 0.3, 0.1, 0.5, 0.3, 0.5]  # no k_p: drifts > 3 m off after ~19 s, |e_ψ| < 0.06 rad
 
 
 class Sniffer:
@@ -213,11 +214,22 @@ async def test_abort_mid_lap_is_on_the_bus_at_once_and_ends_the_lap():
 
 async def test_deviation_beyond_3_m_fails_the_lap(clean_cost):
     async with connected() as (client, _, _):
-        await client.write_params(FAILING)
+        await client.write_params(DRIFTING)
         result = await client.run_lap()
     assert result.status == "failed" and result.reason == "DEVIATION_LIMIT"
     assert result.cost is None and result.max_abs_e_y > 3.0
     assert abs(result.e_y[-1]) > 3.0  # the failing sample itself arrived
+    assert np.all(np.abs(result.e_psi) <= FAIL_E_PSI)
+
+
+async def test_heading_beyond_the_limit_fails_the_lap_with_the_same_reason(clean_cost):
+    async with connected() as (client, _, _):
+        await client.write_params(FAILING)
+        result = await client.run_lap()
+    assert result.status == "failed" and result.reason == "DEVIATION_LIMIT"
+    assert result.cost is None and result.max_abs_e_y < FAIL_E_Y
+    assert abs(result.e_psi[-1]) > FAIL_E_PSI  # the failing sample itself arrived
+    assert np.all(np.abs(result.e_psi[:-1]) <= FAIL_E_PSI)
 
 
 @pytest.mark.parametrize(
@@ -313,30 +325,37 @@ async def test_a_stuck_event_loop_stops_the_heartbeat_and_the_ecu_falls_back():
     assert result.status == "error" and "NO_CONFIRMED_SET" in result.reason
 
 
-async def test_the_bridge_fails_and_aborts_a_lap_beyond_3_m_the_ecu_does_not_report():
-    """An ECU whose own deviation limit is off (here: the SimEcu's set to 100 m) keeps driving;
-    the bridge sees |e_y| > 3 m in the telemetry, fails the lap and aborts it itself.
+@pytest.mark.parametrize("theta, limit", [(DRIFTING, "e_y"), (FAILING, "e_psi")],
+                         ids=["e_y beyond 3 m", "e_psi beyond 0.12 rad"])
+async def test_the_bridge_fails_and_aborts_a_lap_beyond_a_limit_the_ecu_does_not_report(theta, limit):
+    """An ECU whose own deviation limits are off (here: the SimEcu's set to 100 m / 100 rad, as
+    on a car whose firmware predates the heading limit) keeps driving; the bridge sees the
+    first sample beyond a limit in the telemetry, fails the lap and aborts it itself.
 
-    Paced at 10x real time: after the failing sample (k ~ 1250) the lap would go on for
+    Paced at 10x real time: after the failing sample (k ~ 930 or 1930) the lap would go on for
     thousands of samples, seconds of wall time, far beyond the bridge's FAILURE_GRACE_S, so
     only the bridge's ABORT can end it (at time scale 0 a fast machine could finish the lap
     before the grace runs out, and the test would no longer be about the bridge's abort)."""
-    setup = LapSetup(fail_e_y=100.0)
+    setup = LapSetup(fail_e_y=100.0, fail_e_psi=100.0)
     async with connected(time_scale=10.0, sniff=True, setup=setup) as (client, car, sniffer):
-        await client.write_params(FAILING)
+        await client.write_params(theta)
         result = await client.run_lap()
         await asyncio.sleep(0.05)
     assert result.status == "failed" and "bridge" in result.reason, result.reason
+    assert f"|{limit}| = " in result.reason and "lap aborted" in result.reason, result.reason
     assert result.cost is None and result.e_y_rms is None  # no J for the model
-    assert result.max_abs_e_y > FAIL_E_Y
-    k_fail = int(result.k[np.flatnonzero(np.abs(result.e_y) > FAIL_E_Y)[0]])
-    # the ECU really did not stop at 3 m: it streamed samples beyond the failing one
+    beyond = [i for i in range(result.n_samples)
+              if limit_crossed(result.e_y[i], result.e_psi[i]) is not None]
+    assert limit_crossed(result.e_y[beyond[0]], result.e_psi[beyond[0]]) == limit
+    k_fail = int(result.k[beyond[0]])
+    assert f"at k = {k_fail};" in result.reason
+    # the ECU really did not stop at the limit: it streamed samples beyond the failing one
     assert car.ecu.stats.last_lap_samples > k_fail + 1
     # what was on the bus, in order, decoded by an independent codec
     codec = Codec()
     seen = [(m, d) for _, m in sniffer.frames if (d := codec.decode(m)) is not None]
-    failing_at = next(i for i, (_, (name, sig)) in enumerate(seen)
-                      if name == "TELEM_TRACKING" and abs(sig["e_y"]) > FAIL_E_Y)
+    failing_at = next(i for i, (_, (name, sig)) in enumerate(seen) if name == "TELEM_TRACKING"
+                      and limit_crossed(sig["e_y"], sig["e_psi"]) is not None)
     aborts = [(i, sig) for i, (_, (name, sig)) in enumerate(seen)
               if name == "LAP_CMD" and sig["command"] == LapCommand.ABORT]
     assert [sig["reason"] for _, sig in aborts] == [int(AbortReason.TOOL_SAFETY)]

@@ -162,7 +162,7 @@ def test_worst_case_frame_bits_and_bus_load():
 
 
 def test_the_lap_contract_matches_the_dbc():
-    from dbc.lap_contract import DT, HEARTBEAT_TIMEOUT_S, TELEMETRY_MESSAGES
+    from dbc.lap_contract import DT, FAIL_E_PSI, FAIL_E_Y, HEARTBEAT_TIMEOUT_S, TELEMETRY_MESSAGES
     from dbc.theta import THETA_NAMES
 
     db = load_database()
@@ -170,6 +170,10 @@ def test_the_lap_contract_matches_the_dbc():
     assert sorted(ten_ms) == sorted(TELEMETRY_MESSAGES)  # one sample = those frames, every DT
     tool = db.get_node_by_name("TOOL").comment
     assert f"more than {HEARTBEAT_TIMEOUT_S * 1000:.0f} ms (the default" in tool
+    # both deviation limits end a lap FAILED with one reason, DEVIATION_LIMIT
+    status = message("LAP_STATUS").comment
+    assert (f"DEVIATION_LIMIT on the first sample with |e_y| > {FAIL_E_Y:g} m or "
+            f"|e_psi| > {FAIL_E_PSI:g} rad") in status
     carried = [s for name, _ in PARAM_FRAMES for s in message(name).signal_tree
                if s not in ("set_id", "e2e_crc", "e2e_counter")]
     assert tuple(carried) == THETA_NAMES  # the ECU maps DBC values onto the table by position

@@ -34,17 +34,20 @@ from dbc import (
     quantise,
     set_crc,
 )
+from dbc.lap_contract import FAIL_E_PSI, FAIL_E_Y
 from dbc.theta import SAFE_THETA_NORMALISED, THETA_NAMES, to_normalised, to_physical
 from sim_ecu.ecu import SAFE_THETA, SimEcu
 from sim_ecu.faults import FaultInjection, SampleSelection
-from sim_ecu.lap import simulate_laps, simulate_scenario
+from sim_ecu.lap import LapSetup, simulate_laps, simulate_scenario
 from sim_ecu.scenarios import get_scenario
 from tuner.objective import lap_cost
 
 REPO = Path(__file__).resolve().parents[1]
 TELEMETRY = ("TELEM_TRACKING", "TELEM_STEER", "TELEM_PROGRESS")
 GOOD_THETA = (0.49, 0.42, 0.82, 0.73, 0.32, 0.28)  # normalised; completes the lap
-UNSTABLE_THETA = (1.0, 1.0, 0.0, 0.0, 0.0, 1.0)  # leaves the path (|e_y| > 3 m) after ~8 s
+# weaves: |e_ψ| > 0.12 rad after ~6.5 s, |e_y| < 0.5 m; it would leave the path (|e_y| > 3 m)
+# after ~8 s if the heading limit did not stop it
+UNSTABLE_THETA = (1.0, 1.0, 0.0, 0.0, 0.0, 1.0)
 TIMEOUT = 10.0
 
 
@@ -356,12 +359,34 @@ def test_completed_lap_streams_every_sample_and_bridge_j_matches_the_simulation(
 
 
 def test_destabilising_theta_fails_with_deviation_limit_after_the_failing_sample(rig):
+    _ecu, tool = rig(setup=LapSetup(fail_e_psi=10.0))  # the |e_y| limit alone
+    start, end, status = tool.run_lap(UNSTABLE_THETA)
+    assert (status["state"], status["reason"]) == (LapState.FAILED, LapReason.DEVIATION_LIMIT)
+    tracking = tool.frames("TELEM_TRACKING", start, end)
+    assert abs(tracking[-1]["e_y"]) > FAIL_E_Y and all(abs(f["e_y"]) <= FAIL_E_Y for f in tracking[:-1])
+    assert [f["sample_counter"] for f in tracking] == list(range(len(tracking)))
+
+
+def test_a_weaving_lap_fails_on_the_heading_limit_with_the_deviation_reason(rig):
+    """|e_ψ| > 0.12 rad is a deviation limit like |e_y| > 3 m: FAILED (DEVIATION_LIMIT), not
+    LAP_TIMEOUT, right after the first sample beyond it — which is sent."""
     _ecu, tool = rig()
     start, end, status = tool.run_lap(UNSTABLE_THETA)
     assert (status["state"], status["reason"]) == (LapState.FAILED, LapReason.DEVIATION_LIMIT)
     tracking = tool.frames("TELEM_TRACKING", start, end)
-    assert abs(tracking[-1]["e_y"]) > 3.0 and all(abs(f["e_y"]) <= 3.0 for f in tracking[:-1])
+    assert abs(tracking[-1]["e_psi"]) > FAIL_E_PSI
+    assert all(abs(f["e_psi"]) <= FAIL_E_PSI for f in tracking[:-1])
+    assert all(abs(f["e_y"]) < FAIL_E_Y / 2 for f in tracking)  # far inside the 3 m corridor
     assert [f["sample_counter"] for f in tracking] == list(range(len(tracking)))
+    assert status["lap_time"] == pytest.approx((len(tracking) - 1) * 0.01, abs=1e-3)
+
+
+def test_a_lap_beyond_the_time_limit_fails_with_lap_timeout(rig):
+    _ecu, tool = rig(setup=LapSetup(max_time_factor=0.05))  # ~1.8 s of a 36 s lap
+    start, end, status = tool.run_lap(GOOD_THETA)
+    assert (status["state"], status["reason"]) == (LapState.FAILED, LapReason.LAP_TIMEOUT)
+    tracking = tool.frames("TELEM_TRACKING", start, end)
+    assert all(abs(f["e_y"]) <= FAIL_E_Y and abs(f["e_psi"]) <= FAIL_E_PSI for f in tracking)
 
 
 def test_a_finished_lap_returns_to_idle_on_the_next_arm_and_runs_again(rig):
@@ -433,7 +458,7 @@ def test_safe_set_travels_unchanged_and_drives_a_lap():
 
 def _faulty_lap(rig, **faults) -> tuple[SimEcu, Tool, int, int]:
     ecu, tool = rig(faults=FaultInjection(**faults))
-    start, end, status = tool.run_lap(UNSTABLE_THETA)  # a short lap: ~780 samples
+    start, end, status = tool.run_lap(UNSTABLE_THETA)  # a short lap: ~650 samples
     assert status["state"] == LapState.FAILED
     return ecu, tool, start, end
 

@@ -5,10 +5,11 @@ import dataclasses
 import numpy as np
 import pytest
 
+from dbc.lap_contract import FAIL_E_PSI, FAIL_E_Y
 from dbc.theta import THETA_TABLE, to_normalised, to_physical, validate_theta
-from sim_ecu.lap import simulate_laps
+from sim_ecu.lap import LapSetup, SingleLap, simulate_laps
 from sim_ecu.scenarios import NOMINAL, SCENARIOS, get_scenario, vehicle_params
-from tuner.objective import lap_cost
+from tuner.objective import SIM_FAILURE_COST, lap_cost
 
 MANUAL = [0.49, 0.42, 0.82, 0.73, 0.32, 0.28]  # the paper's manually tuned θ
 
@@ -27,10 +28,41 @@ def test_a_destabilising_theta_fails_with_the_failure_cost():
     r = simulate_laps([bad], failure_cost=0.5)
     assert not r.completed[0]
     assert r.cost[0] == 0.5
-    assert r.max_abs_e_y[0] > 3.0
-    assert r.lap_time[0] < 35.0  # ended early, at the 3 m limit
+    assert r.lap_time[0] < 35.0  # ended early: it weaves beyond the heading limit first
     r2 = simulate_laps([bad], failure_cost=1.0)
     assert r2.cost[0] == 1.0
+    # without the heading limit it weaves on until it leaves the 3 m corridor
+    wide = simulate_laps([bad], setup=LapSetup(fail_e_psi=10.0))
+    assert not wide.completed[0] and wide.max_abs_e_y[0] > FAIL_E_Y
+    assert r.max_abs_e_y[0] < FAIL_E_Y and r.lap_time[0] < wide.lap_time[0] < 35.0
+
+
+def test_the_heading_limit_fails_a_lap_on_the_batch_and_the_single_path_alike():
+    """|e_ψ| > fail_e_psi ends a lap as failed at its first sample beyond it, like |e_y| > 3 m."""
+    tight = LapSetup(fail_e_psi=0.01)  # MANUAL reaches |e_ψ| ≈ 0.04 rad on the nominal lap
+    single = simulate_laps([MANUAL], setup=tight, traces=True)
+    batch = simulate_laps([MANUAL, MANUAL], setup=tight)
+    assert not single.completed[0] and not batch.completed.any()
+    assert single.cost[0] == SIM_FAILURE_COST and single.max_abs_e_y[0] < 1.0
+    assert list(batch.n_samples) == [single.n_samples[0]] * 2
+    assert np.all(np.abs(single.traces[0]["e_psi"]) <= 0.01)  # the samples before the failing one
+    lap = SingleLap(np.array([MANUAL]), NOMINAL, setup=tight)
+    while (last := lap.step()) is not None:
+        failing = last
+    assert (lap.outcome, lap.failed_on, lap.n_samples) == ("failed", "e_psi", single.n_samples[0])
+    assert abs(failing.e_psi) > 0.01 and failing.k == lap.n_samples
+    # a limit out of reach changes nothing on a lap that stays well inside the default one
+    loose = simulate_laps([MANUAL], setup=LapSetup(fail_e_psi=10.0))
+    default = simulate_laps([MANUAL])
+    assert loose.completed[0] and default.completed[0] and loose.cost[0] == default.cost[0]
+    assert FAIL_E_PSI == LapSetup().fail_e_psi
+
+
+def test_a_lap_beyond_the_time_limit_fails_on_time():
+    lap = SingleLap(np.array([MANUAL]), NOMINAL, setup=LapSetup(max_time_factor=0.05))
+    while lap.step() is not None:
+        pass
+    assert (lap.outcome, lap.failed_on) == ("failed", "time")
 
 
 def test_batch_results_equal_single_results():

@@ -18,7 +18,7 @@ from sim_ecu.lap import simulate_laps
 from sim_ecu.scenarios import get_scenario
 
 GOOD = "0.5,0.1,0.5,0.5,0.3,0.05"
-FAILING = "0.5,0.5,0.5,0.5,0.5,0.5"
+FAILING = "0.5,0.5,0.5,0.5,0.5,0.5"  # weaves: |e_ψ| > 0.12 rad after ~9.3 s
 
 
 def run_json(capsys, *argv: str) -> tuple[int, dict]:
@@ -48,7 +48,7 @@ def test_failed_lap_exits_1_with_the_failure_cost(capsys):
     code, row = run_json(capsys, "--theta", FAILING, "--failure-cost", "0.5")
     assert code == 1
     assert row["status"] == "failed" and row["completed"] is False
-    assert row["cost"] == 0.5 and row["max_abs_e_y"] > 3.0
+    assert row["cost"] == 0.5 and row["reason"] == "DEVIATION_LIMIT"  # weaves beyond |e_ψ| 0.12 rad
 
 
 def test_human_output(capsys):

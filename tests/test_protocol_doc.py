@@ -445,7 +445,7 @@ def _resolve(source: str) -> float:
     return _import_attr(source)
 
 
-UNIT_FACTORS = {"ms": 1000.0, "s": 1.0, "m": 1.0, "–": 1.0}
+UNIT_FACTORS = {"ms": 1000.0, "s": 1.0, "m": 1.0, "rad": 1.0, "–": 1.0}
 
 
 def test_constants_match_code(tables):

@@ -11,12 +11,14 @@ import numpy as np
 import pytest
 
 from dbc import Codec, DecodeStats
-from hil_bridge.recorder import LapRecorder, decode_stats_delta
+from dbc.lap_contract import FAIL_E_PSI, FAIL_E_Y
+from hil_bridge.recorder import LapRecorder, LimitCrossing, decode_stats_delta
 from sim_ecu.lap import SingleLap, simulate_laps
 from sim_ecu.scenarios import get_scenario
 from tuner.objective import cost_terms
 
 THETA = np.array([0.5, 0.1, 0.5, 0.5, 0.3, 0.05])  # completes the test-vehicle lap
+WEAVING = np.array([0.5] * 6)  # test vehicle: |e_ψ| > 0.12 rad after ~9 s, |e_y| still < 1 m
 
 
 @pytest.fixture(scope="module")
@@ -181,11 +183,64 @@ def test_deviation_beyond_3_m_fails_the_lap_without_the_ecu():
         e_y = 3.2 if k == 12 else 0.1
         for name, sig in telemetry_signals(k, e_y, 0.0, 0.0, 1.0, 20.0):
             rec.feed(name, sig, 0.0)
-    assert rec.failure == (12, 3.2)
+    assert rec.failure == LimitCrossing(12, 3.2, 0.0, "e_y")
     res = rec.result("completed", lap_time=0.2)
     assert res.status == "failed" and "DEVIATION_LIMIT" in res.reason
     assert res.cost is None and res.max_abs_e_y == pytest.approx(3.2)
     assert res.n_samples == 20  # samples are still there for plots
+
+
+def test_heading_beyond_the_limit_fails_the_lap_from_decoded_frames():
+    """|e_ψ| > 0.12 rad in one TELEM_TRACKING frame (through the codec) fails a lap whose |e_y|
+    never leaves 0.1 m; the first crossing by k wins, whichever limit and arrival order."""
+    tx = Codec()
+    frames = []
+    for k in [*range(15, 20), *range(15)]:  # k = 15 (|e_y| = 3.5 m) arrives before k = 12
+        e_y, e_psi = (3.5, 0.0) if k == 15 else (0.1, 0.13 if k == 12 else 0.01)
+        for name, sig in telemetry_signals(k, e_y, e_psi, 0.0, 1.0, 20.0):
+            frames.append(tx.encode(name, sig))
+    rec = LapRecorder()
+    feed_frames(rec, frames)
+    assert rec.failure.k == 12 and rec.failure.limit == "e_psi"
+    assert rec.failure.e_psi == pytest.approx(0.13, abs=1e-5) and rec.failure.e_y == pytest.approx(0.1)
+    res = rec.result("completed", lap_time=0.2)
+    assert res.status == "failed" and res.cost is None
+    assert res.reason == "DEVIATION_LIMIT (bridge: |e_psi| = 0.130 rad at k = 12)"
+    # below the limit it is an ordinary lap; a looser limit lets the same frames complete
+    loose = LapRecorder(fail_e_psi=0.2, fail_e_y=4.0)
+    feed_frames(loose, frames)
+    assert loose.failure is None and loose.result("completed", lap_time=0.2).status == "completed"
+
+
+def test_a_real_weaving_lap_fails_on_the_heading_limit_at_the_simulators_failing_sample():
+    """The simulator (SingleLap, what the ECU steps) and the bridge apply one rule: the recorder
+    flags exactly the sample at which the simulated lap failed, on e_ψ, with |e_y| far below 3 m."""
+    sc = get_scenario("test-vehicle")
+    single = SingleLap(WEAVING[None, :], sc.params, sc.effects)
+    samples = []
+    while (s := single.step()) is not None:
+        samples.append(s)
+    assert single.outcome == "failed" and single.failed_on == "e_psi"
+    assert abs(samples[-1].e_psi) > FAIL_E_PSI and max(abs(s.e_y) for s in samples) < FAIL_E_Y / 2
+    rec = LapRecorder()
+    feed_frames(rec, frames_of(samples, single.length))
+    assert rec.failure.k == samples[-1].k == single.n_samples and rec.failure.limit == "e_psi"
+    # an ECU that does not enforce it reports COMPLETED; the bridge still fails the lap
+    res = rec.result("completed", lap_time=single.lap_time)
+    assert res.status == "failed" and res.cost is None and "|e_psi|" in res.reason
+    # the bridge's own abort after it saw the crossing (a replayed log) is a failure too
+    aborted = rec.result("aborted", reason="TOOL_SAFETY")
+    assert aborted.status == "failed" and aborted.reason == rec.failure.reason(aborted=True)
+    assert rec.result("aborted", reason="OPERATOR").status == "aborted"  # an operator's is not
+
+
+def test_without_a_crossing_a_tool_safety_abort_stays_an_abort():
+    rec = LapRecorder()
+    for k in range(10):
+        for name, sig in telemetry_signals(k, 0.1, 0.01, 0.0, 1.0, 20.0):
+            rec.feed(name, sig, 0.0)
+    res = rec.result("aborted", reason="TOOL_SAFETY")
+    assert res.status == "aborted" and res.reason == "TOOL_SAFETY"
 
 
 @pytest.mark.parametrize("status", ["failed", "aborted", "timeout", "error"])

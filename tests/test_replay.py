@@ -13,22 +13,24 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from dbc.lap_contract import FAIL_E_PSI, FAIL_E_Y
 from hil_bridge.cli import main
 from hil_bridge.client import EcuClient
 from hil_bridge.mcap_log import McapLogReader, McapLogWriter
 from hil_bridge.replay import ReplayError, replay_file
 from hil_bridge.simulated_car import embedded_car
+from sim_ecu.lap import LapSetup
 from tuner.lf_dataset import LFDataset
 from tuner.objective import cost_terms
 from tuner.session import Session, SessionConfig
 
 GOOD = [0.5, 0.1, 0.5, 0.5, 0.3, 0.05]  # completes a test-vehicle lap
-FAILING = [0.5] * 6
+FAILING = [0.5] * 6  # weaves: beyond the heading limit (|e_ψ| > 0.12 rad) after ~9.3 s
 
 
-async def _drive(theta, log: McapLogWriter, time_scale: float = 0.0):
+async def _drive(theta, log: McapLogWriter, time_scale: float = 0.0, setup: LapSetup = LapSetup()):
     # not a heartbeat test: 1 s, so that a stalled test process does not abort the lap
-    with embedded_car("test-vehicle", time_scale, heartbeat_timeout=1.0) as car:
+    with embedded_car("test-vehicle", time_scale, heartbeat_timeout=1.0, setup=setup) as car:
         client = EcuClient(car.bus, log=log)
         await client.start()
         try:
@@ -68,7 +70,24 @@ def test_replay_keeps_a_failed_lap_failed(live_laps):
     assert live.status == "failed", live.reason
     (lap,) = replay_file(path)[0]
     assert lap.result.status == "failed" and lap.result.cost is None
-    assert lap.result.max_abs_e_y > 3.0
+    assert lap.result.reason == live.reason == "DEVIATION_LIMIT"  # the ECU's, on the heading
+    assert abs(lap.result.e_psi[-1]) > FAIL_E_PSI and lap.result.max_abs_e_y < FAIL_E_Y
+
+
+def test_replay_fails_a_lap_beyond_the_heading_limit_that_the_ecu_did_not_fail(tmp_path):
+    """An ECU without the heading limit (firmware older than the rule) drives on; live, the
+    bridge failed the lap and aborted it (TOOL_SAFETY). The log shows an ABORTED lap, and its
+    replay scores it as live did: failed at the same sample, for the same reason."""
+    path = tmp_path / "weaving.mcap"
+    # paced (10x) so that the bridge's abort, not the end of the lap, ends it
+    with McapLogWriter(path) as log:
+        live = asyncio.run(_drive(FAILING, log, time_scale=10.0,
+                                  setup=LapSetup(fail_e_psi=100.0, fail_e_y=100.0)))
+    assert live.status == "failed" and "|e_psi| = " in live.reason, live.reason
+    (lap,) = replay_file(path)[0]
+    r = lap.result
+    assert (r.status, r.reason, r.cost) == ("failed", live.reason, None)
+    assert r.theta == pytest.approx(live.theta, abs=1e-6)
 
 
 def test_other_weights_rescore_the_same_samples(live_laps):
@@ -128,6 +147,7 @@ import asyncio, os, signal, threading
 from hil_bridge.mcap_log import McapLogWriter
 from hil_bridge.client import EcuClient
 from hil_bridge.simulated_car import embedded_car
+from sim_ecu.lap import LapSetup
 async def go():
     with embedded_car("test-vehicle", 10.0, heartbeat_timeout=1.0) as car:
         log = McapLogWriter({str(path)!r})

@@ -21,7 +21,7 @@ from textual.widget import Widget
 from textual.widgets import DataTable, ProgressBar, Static
 from textual_plotext import PlotextPlot
 
-from dbc.lap_contract import FAIL_E_Y
+from dbc.lap_contract import FAIL_E_PSI, FAIL_E_Y
 from dbc.theta import THETA_TABLE, to_physical
 from tuner.session_records import Trial
 
@@ -97,7 +97,8 @@ class LapPicture:
 
     @property
     def margin(self) -> float:
-        """How far the worst |e_y| so far is from the deviation limit (m)."""
+        """How far the worst |e_y| so far is from its deviation limit (m); the e_ψ plot shows
+        the heading limit."""
         return FAIL_E_Y - self.max_abs_e_y
 
 
@@ -191,7 +192,7 @@ class LapView(Vertical):
             yield Static(id="lap-metrics")
         with Horizontal(id="lap-plots"):
             yield TracePlot("e_y", "m", limit=FAIL_E_Y, id="plot-ey")
-            yield TracePlot("e_ψ", "rad", id="plot-epsi")
+            yield TracePlot("e_ψ", "rad", limit=FAIL_E_PSI, id="plot-epsi")
             yield TracePlot("δ", "rad", id="plot-delta")
 
     def show(self, pic: LapPicture | None, headline: str = "") -> None:
