@@ -801,8 +801,9 @@ class EcuClient:
         self._check_abort(lap, now)
         if lap.failure_deadline is not None and now > lap.failure_deadline:
             self._safe_abort(AbortReason.TOOL_SAFETY)
-            failure = lap.recorder.failure  # set with the deadline
-            lap.finish(_End("failed", failure.reason(aborted=True), (failure.k + 1) * lap.recorder.dt))
+            # an abort after a crossing: the recorder's result() makes it the failure it is
+            k = lap.recorder.failure.k  # set with the deadline
+            lap.finish(_End("aborted", AbortReason.TOOL_SAFETY.name, (k + 1) * lap.recorder.dt))
         elif now - lap.last_rx > ECU_SILENCE_S:
             self._safe_abort(AbortReason.TOOL_ERROR)
             lap.finish(_End("error", f"ECU silent for more than {ECU_SILENCE_S:g} s"))

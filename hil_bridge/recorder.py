@@ -80,19 +80,13 @@ class LimitCrossing(NamedTuple):
     e_psi: float
     limit: str  # "e_y" or "e_psi": which limit it crossed (dbc.lap_contract.limit_crossed)
 
-    @property
-    def value(self) -> float:
-        """The measured value beyond its limit (e_y in m or e_psi in rad)."""
-        return self.e_y if self.limit == "e_y" else self.e_psi
-
-    def describe(self) -> str:
-        """``|e_y| = 3.200 m at k = 12`` / ``|e_psi| = 0.130 rad at k = 12``."""
-        return f"|{self.limit}| = {abs(self.value):.3f} {LIMIT_UNITS[self.limit]} at k = {self.k}"
-
     def reason(self, *, aborted: bool = False) -> str:
-        """The failed lap's reason; ``aborted``: the bridge had to abort it (TOOL_SAFETY)."""
+        """The failed lap's reason, e.g. ``DEVIATION_LIMIT (bridge: |e_psi| = 0.130 rad at k =
+        12)``; ``aborted``: the bridge had to abort it (TOOL_SAFETY)."""
+        value = self.e_y if self.limit == "e_y" else self.e_psi
         tail = "; no FAILED status from the ECU, lap aborted" if aborted else ""
-        return f"DEVIATION_LIMIT (bridge: {self.describe()}{tail})"
+        return (f"DEVIATION_LIMIT (bridge: |{self.limit}| = {abs(value):.3f} "
+                f"{LIMIT_UNITS[self.limit]} at k = {self.k}{tail})")
 
 
 @dataclass(frozen=True)

@@ -8,14 +8,11 @@ floats, :data:`~sim_ecu.xp.SCALAR`, ~10× faster at n = 1 and what the ECU steps
 - Flying start: the car starts on the start line (mid first straight) exactly on the path, at the
   planned speed, so the lap measures tracking rather than launch.
 - A lap ends *completed* when the matched arc length reaches one lap length, or *failed* as soon as
-  the measured |e_y| exceeds ``fail_e_y`` (3 m), the measured |e_ψ| exceeds ``fail_e_psi``
-  (0.12 rad, :data:`~dbc.lap_contract.FAIL_E_PSI`: at 40 m/s a car pointing that far off the
-  path drifts sideways at ~4.8 m/s — it is sliding or weaving, and would leave the 3 m corridor
-  within a second; so an oscillating controller fails on a documented criterion instead of
-  completing a lap that costs more than a failed one), or the lap takes longer than
-  ``max_time_factor`` × the planned lap time. Both deviation limits are the rule of
-  :func:`dbc.lap_contract.limit_crossed`, the same check as the bridge's. A failed lap costs
-  ``failure_cost`` (0.5 in the simulation studies).
+  the measured |e_y| exceeds ``fail_e_y`` (3 m) or the measured |e_ψ| exceeds ``fail_e_psi``
+  (0.12 rad, why: :data:`~dbc.lap_contract.FAIL_E_PSI`) — the rule of
+  :func:`dbc.lap_contract.limit_crossed`, the bridge's check too — or when the lap takes longer
+  than ``max_time_factor`` × the planned lap time. A failed lap costs ``failure_cost`` (0.5 in
+  the simulation studies).
 - J comes from :func:`tuner.objective.cost_rows` (the batch form of ``cost_terms``) over the
   samples of the lap (k = 0 … N−1, taken at the start of each controller period), from the
   *measured* e_y, e_ψ (what the ECU streams) and the commanded δ.
