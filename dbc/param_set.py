@@ -30,7 +30,9 @@ PARAM_FRAMES: tuple[tuple[str, tuple[str, str]], ...] = (
     ("PARAM_SET_C", ("t_d", "t_out")),
 )
 SAFE_SET_ID = 0
-#: PARAM_SET_C must arrive within this time after PARAM_SET_A of the same set.
+#: PARAM_SET_B and _C must arrive within this time after PARAM_SET_A of the same set; a set still
+#: incomplete then is answered REJECTED TIMEOUT. The tool's PARAM_ACK wait is derived from it
+#: (``hil_bridge.client.ACK_TIMEOUT_S``) so that it sees that answer.
 ASSEMBLY_TIMEOUT_S = 0.5
 
 
@@ -142,6 +144,8 @@ class ParamSetAssembler:
 
     A broken set is answered once: its remaining frames are ignored until the next
     PARAM_SET_A. It does not know whether a lap is running; the ECU answers LAP_ACTIVE itself.
+    It has no clock: an ECU calls :meth:`expire` (by :attr:`deadline`) so that a set whose last
+    frames never come is answered too; a log replay need not.
     """
 
     def __init__(self, timeout_s: float = ASSEMBLY_TIMEOUT_S) -> None:
@@ -169,7 +173,7 @@ class ParamSetAssembler:
             return None  # rest of a set already rejected
         elif self._set_id is None or index != self._next or set_id != self._set_id:
             return self._fail(set_id, NackReason.INCOMPLETE)
-        elif timestamp - self._started_at > self.timeout_s:
+        elif self._expired(timestamp):
             return self._fail(set_id, NackReason.TIMEOUT)
         for param in PARAM_FRAMES[index][1]:
             self._values[param] = float(signals[param])
@@ -183,6 +187,21 @@ class ParamSetAssembler:
         if not _in_range(theta):
             return AssembledSet(set_id, theta, NackReason.OUT_OF_RANGE)
         return AssembledSet(set_id, theta, NackReason.NONE)
+
+    @property
+    def deadline(self) -> float | None:
+        """When the set being assembled times out (None: no set open)."""
+        return None if self._set_id is None else self._started_at + self.timeout_s
+
+    def expire(self, now: float) -> AssembledSet | None:
+        """The TIMEOUT verdict for a set still incomplete after its window (its last frames were
+        lost), answered once like any broken set; None while no open set has expired."""
+        if self._set_id is None or not self._expired(now):
+            return None
+        return self._fail(self._set_id, NackReason.TIMEOUT)
+
+    def _expired(self, now: float) -> bool:
+        return now - self._started_at > self.timeout_s
 
     def _fail(self, set_id: int, reason: int) -> AssembledSet:
         self._reset()

@@ -64,6 +64,7 @@ from dbc import (
 from dbc.envelope import Envelope
 from dbc.errors import HilTunerError
 from dbc.lap_contract import DT, TELEMETRY_MESSAGES
+from dbc.param_set import ASSEMBLY_TIMEOUT_S
 from dbc.theta import to_normalised, to_physical, validate_theta
 from hil_bridge.heartbeat import (
     HB_TOOL_ID,
@@ -91,6 +92,19 @@ ABORT_CONFIRM_S = 0.5
 #: (a periodic status sent just before the ECU handled ARM may show an old refusal).
 ARM_TIMEOUT_S = 1.0
 ARM_REFUSAL_WAIT_S = 0.15
+#: Longest wait after LAP_CMD START for the lap to show it runs (LAP_STATUS RUNNING or telemetry);
+#: the ECU answers START at once, as it answers ARM. Without it a lost START left the lap waiting
+#: for ever: the ECU's periodic ARMED status keeps the silence watchdog quiet.
+START_TIMEOUT_S = ARM_TIMEOUT_S
+#: ...and the ARMED statuses of the lap's set the ECU must have sent since START before the tool
+#: calls START lost: a second of the 10 Hz LAP_STATUS. Counting frames, not only the clock, keeps a
+#: tool whose own loop stalled (and has a queue of RUNNING frames to read) from calling it lost.
+START_LOST_STATUSES = 10
+#: How much later than the close of the ECU's set window a REJECTED TIMEOUT may arrive.
+ACK_MARGIN_S = 0.1
+#: Default PARAM_ACK wait per write attempt: longer than the ECU's set window, so that a set whose
+#: last frames were lost on the bus is seen answered REJECTED TIMEOUT, not unanswered.
+ACK_TIMEOUT_S = ASSEMBLY_TIMEOUT_S + ACK_MARGIN_S
 SEND_TIMEOUT_S = 0.05
 _WATCH_PERIOD_S = 0.02
 #: Frames handled per loop callback: bounds how long a telemetry burst delays the loop's timers.
@@ -102,7 +116,11 @@ LOOP_STALE_S = 1.0
 #: How the tool heartbeat is sent: "auto" (kernel BCM on SocketCAN, else a thread), or forced.
 HEARTBEAT_KINDS = ("auto", "kernel", "thread")
 
-_RETRIED_NACKS = (NackReason.INCOMPLETE, NackReason.TIMEOUT)
+#: The rejections a write retries (with a new set id), with what they say about the bus.
+_RETRIED_NACKS = {
+    NackReason.INCOMPLETE: "a PARAM_SET frame lost or out of order",
+    NackReason.TIMEOUT: f"not complete within {ASSEMBLY_TIMEOUT_S:g} s: PARAM_SET_B/C lost",
+}
 _ARM_REFUSALS = (LapReason.NO_CONFIRMED_SET, LapReason.HEARTBEAT_LOST, LapReason.NOT_ARMED)
 
 T = TypeVar("T")
@@ -216,6 +234,8 @@ class _LapRun:
     end: asyncio.Future[_End]
     armed: asyncio.Future[None]
     phase: _Phase = _Phase.ARMING
+    started: bool = False  # the ECU showed the lap runs (RUNNING status or telemetry)
+    armed_since_start: int = 0  # LAP_STATUS ARMED of this set received after START
     last_rx: float = field(default_factory=time.monotonic)
     refusal: str | None = None
     refusal_at: float = 0.0
@@ -269,7 +289,7 @@ class EcuClient:
         *,
         envelope: Envelope | None = None,
         log: McapLogWriter | None = None,
-        ack_timeout: float = 0.25,
+        ack_timeout: float = ACK_TIMEOUT_S,
         retries: int = 3,
         max_lost: int = 0,
         heartbeat_period: float = 0.1,
@@ -278,7 +298,10 @@ class EcuClient:
         loop_stale_s: float = LOOP_STALE_S,
     ) -> None:
         """``writer``: None to write θ with the DBC's PARAM_SET handshake, or another write path
-        (:class:`~hil_bridge.xcp_writer.XcpParamWriter`: XCP on CAN with an A2L)."""
+        (:class:`~hil_bridge.xcp_writer.XcpParamWriter`: XCP on CAN with an A2L).
+        ``ack_timeout``: PARAM_ACK wait per attempt; one shorter than the ECU's set window
+        (:data:`~dbc.param_set.ASSEMBLY_TIMEOUT_S`) takes a set whose last frames were lost for
+        an unanswered one (retried all the same, reported as "no PARAM_ACK")."""
         if ack_timeout <= 0 or heartbeat_period <= 0 or loop_stale_s <= 0:
             raise ValueError("ack_timeout, heartbeat_period and loop_stale_s must be > 0")
         if heartbeat not in HEARTBEAT_KINDS:
@@ -529,6 +552,7 @@ class EcuClient:
         if lap is None or lap.phase is not _Phase.RUNNING or lap.end.done():
             return
         lap.last_rx = now
+        lap.started = True
         sample = lap.recorder.feed(name, signals, ts)
         if lap.recorder.failure is not None and lap.failure_deadline is None:
             lap.failure_deadline = now + FAILURE_GRACE_S
@@ -559,7 +583,11 @@ class EcuClient:
             elif state == LapState.ABORTED and lap.abort_reason is not None:
                 lap.finish(_End("aborted", _name(LapReason, reason), lap_time))
             return
-        if state == LapState.COMPLETED and same_set:
+        if state == LapState.RUNNING and same_set:
+            lap.started = True
+        elif state == LapState.ARMED and same_set:
+            lap.armed_since_start += 1
+        elif state == LapState.COMPLETED and same_set:
             lap.finish(_End("completed", None, lap_time))
         elif state == LapState.FAILED and same_set:
             lap.finish(_End("failed", _name(LapReason, reason), lap_time))
@@ -638,7 +666,8 @@ class EcuClient:
             if status == AckStatus.ACCEPTED:
                 problems.append(f"set {set_id}: ack CRC {crc:#010x} != expected {expected:#010x}")
             elif reason in _RETRIED_NACKS:
-                problems.append(f"set {set_id}: rejected {_name(NackReason, reason)}")
+                problems.append(f"set {set_id}: rejected {_name(NackReason, reason)} "
+                                f"({_RETRIED_NACKS[reason]})")
             else:
                 raise ParamRejected(reason, set_id)
         raise AckTimeout(
@@ -797,9 +826,16 @@ class EcuClient:
         return lap.end.result()
 
     def _judge(self, lap: _LapRun, now: float, t_start: float, timeout: float | None) -> None:
-        """The running lap's deadlines: bridge-seen failure, ECU silence, the wall timeout."""
+        """The running lap's deadlines: START unanswered, bridge-seen failure, ECU silence, the
+        wall timeout."""
         self._check_abort(lap, now)
-        if lap.failure_deadline is not None and now > lap.failure_deadline:
+        if (not lap.started and now - t_start > START_TIMEOUT_S
+                and lap.armed_since_start >= START_LOST_STATUSES):
+            self._safe_abort(AbortReason.TOOL_ERROR)
+            state = _name(LapState, self._ecu_state) if self._ecu_state is not None else "none"
+            lap.finish(_End("error", f"ECU did not start the lap within {START_TIMEOUT_S:g} s of "
+                                     f"START (state {state}; START lost?)"))
+        elif lap.failure_deadline is not None and now > lap.failure_deadline:
             self._safe_abort(AbortReason.TOOL_SAFETY)
             # an abort after a crossing: the recorder's result() makes it the failure it is
             k = lap.recorder.failure.k  # set with the deadline

@@ -11,7 +11,8 @@ Protocol (``docs/protocol.md``; summary):
   every change.
 - PARAM_SET_A/B/C → PARAM_ACK: refused while a lap is ARMED/RUNNING (LAP_ACTIVE) or outside the
   contract's :data:`~dbc.theta.THETA_TABLE` (OUT_OF_RANGE); an accepted set becomes the
-  applied, confirmed set.
+  applied, confirmed set. A set still incomplete when its window closes is answered REJECTED
+  TIMEOUT then, so one whose last frames were lost on the bus is answered too.
 - LAP_CMD ARM (needs the confirmed set's id, else IDLE/NO_CONFIRMED_SET), START (needs ARMED,
   else IDLE/NOT_ARMED), ABORT (any state, at once: no telemetry after it, ABORTED with the echoed
   reason). A finished lap (COMPLETED/FAILED/ABORTED) returns to IDLE on the next ARM.
@@ -63,7 +64,7 @@ from dbc.lap_contract import HEARTBEAT_TIMEOUT_S, TELEMETRY_MESSAGES
 from dbc.param_set import SAFE_SET_ID, ack_signals, safe_theta
 from dbc.theta import SAFE_THETA_NORMALISED, THETA_NAMES, THETA_TABLE, to_normalised
 from dbc.xcp import CAN_ID_MASTER, CAN_ID_SLAVE, Err
-from sim_ecu.faults import NO_FAULTS, FaultInjection, LapFaults
+from sim_ecu.faults import NO_FAULTS, TOOL_MESSAGES, FaultInjection, LapFaults
 from sim_ecu.lap import LapSample, LapSetup, SingleLap
 from sim_ecu.scenarios import Scenario, get_scenario
 from sim_ecu.xcp_slave import XcpSlave
@@ -81,7 +82,6 @@ SEND_TIMEOUT_S = 0.1  # a full transmit queue must not stall the ECU for longer
 MAX_WAIT_S = 0.05  # longest sleep in the loop: bounds the reaction time of stop()
 MAX_FRAMES_PER_TURN = 64  # a flooding tool cannot starve the lap
 
-_TOOL_MESSAGES = ("LAP_CMD", "PARAM_SET_A", "PARAM_SET_B", "PARAM_SET_C", "HB_TOOL")
 _PARAM_FRAMES = ("PARAM_SET_A", "PARAM_SET_B", "PARAM_SET_C")
 _ACTIVE_STATES = (LapState.ARMED, LapState.RUNNING)
 # half a DBC step: a decoded physical value may sit a rounding error outside [low, high]
@@ -183,7 +183,7 @@ class SimEcu:
         self.stats = EcuStats()
         self._setup = setup
         self._dt = self._setup.control.dt
-        self._tool_ids = {message(n).frame_id: n for n in _TOOL_MESSAGES}
+        self._tool_ids = {message(n).frame_id: n for n in TOOL_MESSAGES}
         self._assembler = ParamSetAssembler()
         self._ranges = {
             "e_y": _signal_range("TELEM_TRACKING", "e_y"),
@@ -221,6 +221,7 @@ class SimEcu:
         self._nacks_left = faults.nack_sets
         self._unanswered_left = faults.unanswered_sets
         self._wrong_crc_left = faults.wrong_crc_sets
+        self._tool_frames_seen = dict.fromkeys(TOOL_MESSAGES, 0)  # for faults.lost_tool_frames
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.ready = threading.Event()
@@ -273,11 +274,14 @@ class SimEcu:
 
         The heartbeat is supervised only after the receive queue is drained: if this thread was
         not scheduled for a while (a loaded host), the tool's heartbeats are waiting in the queue
-        and must count before a missing heartbeat is declared."""
+        and must count before a missing heartbeat is declared (and a set's last frames before its
+        window is declared closed)."""
         self._periodic(now)
         wait = self._step_lap_if_due(now)
         self._receive(wait)
-        self._supervise_heartbeat(time.monotonic())
+        now = time.monotonic()
+        self._supervise_heartbeat(now)
+        self._expire_set(now)
 
     def _shut_down(self) -> None:
         if self.state in _ACTIVE_STATES:
@@ -410,6 +414,8 @@ class SimEcu:
                 or frame.arbitration_id not in self._tool_ids):
             self.stats.frames_ignored += 1
             return
+        if self.faults.lost_tool_frames and self._lost_on_the_bus(frame):
+            return
         decoded = self.codec.decode(frame)  # None: rejected and counted in codec.stats
         if decoded is None:
             return
@@ -424,7 +430,21 @@ class SimEcu:
             if verdict is not None:
                 self._answer_set(verdict.set_id, verdict.theta, verdict.reason)
 
+    def _lost_on_the_bus(self, frame: can.Message) -> bool:
+        """Fault injection: whether this tool frame is one ``faults.lost_tool_frames`` loses."""
+        name = self._tool_ids[frame.arbitration_id]
+        n = self._tool_frames_seen[name]
+        self._tool_frames_seen[name] = n + 1
+        return (name, n) in self.faults.lost_tool_frames
+
     # -- parameter sets --------------------------------------------------------------------
+
+    def _expire_set(self, now: float) -> None:
+        """Answer a set still incomplete when its window closed (REJECTED TIMEOUT): without this
+        a set whose PARAM_SET_C (or B and C) was lost on the bus would never be answered."""
+        verdict = self._assembler.expire(now)
+        if verdict is not None:
+            self._answer_set(verdict.set_id, verdict.theta, verdict.reason)
 
     def _answer_set(self, set_id: int, theta: tuple[float, ...] | None, reason: int) -> None:
         if reason == NackReason.NONE and theta is not None:
@@ -540,6 +560,9 @@ class SimEcu:
             wait = min(wait, self._next_fault - now)
         if self._last_hb is not None and self.mode == EcuMode.NORMAL:
             wait = min(wait, self._last_hb + self.heartbeat_timeout - now)
+        set_deadline = self._assembler.deadline
+        if set_deadline is not None:
+            wait = min(wait, set_deadline - now)
         lap = self._lap
         if lap is None or self.state != LapState.RUNNING:
             return min(max(wait, 0.0), MAX_WAIT_S)

@@ -6,6 +6,9 @@ error frames — on demand and reproducibly. :class:`FaultInjection` says which;
 *after* the codec built a frame, so the receiver sees exactly what a real fault would produce
 (a counter jump, a duplicate counter, a bad CRC, ...).
 
+Frames from the tool can be lost too (``lost_tool_frames``): the ECU never sees them, as if the
+bus had dropped them, so the tool's handling of a lost LAP_CMD or PARAM_SET_* frame can be tested.
+
 Telemetry faults pick samples (by the ECU's sample counter k of a lap) with a
 :class:`SampleSelection`: every n-th sample, listed samples, or a seeded random share. The random
 picks depend only on ``FaultInjection.seed``, the fault and the lap number, never on timing.
@@ -20,6 +23,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from dbc.lap_contract import TELEMETRY_MESSAGES
+
+#: The messages the tool sends (the DBC's TOOL node): what ``lost_tool_frames`` can name.
+TOOL_MESSAGES = ("LAP_CMD", "PARAM_SET_A", "PARAM_SET_B", "PARAM_SET_C", "HB_TOOL")
 
 
 @dataclass(frozen=True)
@@ -89,6 +95,11 @@ class FaultInjection:
       ``nack_sets`` — the next n complete parameter sets are REJECTED with reason INTERNAL;
       ``unanswered_sets`` — the next n complete sets get no PARAM_ACK at all (tool times out);
       ``wrong_crc_sets`` — the next n accepted sets are acked with a wrong set_crc.
+    Tool frames:
+      ``lost_tool_frames`` — (message, n) pairs: the n-th (0-based) frame of that tool message
+      the ECU receives is lost on the bus (never decoded, so the next one shows a counter jump);
+      e.g. ``("LAP_CMD", 1)`` is the first START after an ARM, ``("PARAM_SET_C", 0)`` the
+      first set's last frame.
     """
 
     seed: int = 0
@@ -101,8 +112,15 @@ class FaultInjection:
     nack_sets: int = 0
     unanswered_sets: int = 0
     wrong_crc_sets: int = 0
+    lost_tool_frames: frozenset[tuple[str, int]] = frozenset()
 
     def __post_init__(self) -> None:
+        lost = frozenset((str(name), int(n)) for name, n in self.lost_tool_frames)
+        object.__setattr__(self, "lost_tool_frames", lost)
+        for name, n in lost:
+            if name not in TOOL_MESSAGES or n < 0:
+                raise ValueError(f"lost_tool_frames: ({name!r}, {n}) is not (tool message, n >= 0)"
+                                 f" (tool messages: {', '.join(TOOL_MESSAGES)})")
         for name in _TELEMETRY_FAULTS:
             object.__setattr__(self, name, _selection(getattr(self, name)))
         for name in ("nack_sets", "unanswered_sets", "wrong_crc_sets"):

@@ -22,8 +22,11 @@ import pytest
 from dbc import AbortReason, Codec, LapCommand, LapReason, LapState, NackReason, quantise
 from dbc.envelope import Envelope, EnvelopeError
 from dbc.lap_contract import FAIL_E_PSI, FAIL_E_Y, limit_crossed
+from dbc.param_set import ASSEMBLY_TIMEOUT_S
 from dbc.theta import to_normalised, to_physical
 from hil_bridge.client import (
+    ACK_TIMEOUT_S,
+    START_TIMEOUT_S,
     AckTimeout,
     EcuClient,
     NoConfirmedSet,
@@ -167,6 +170,58 @@ async def test_no_valid_ack_after_all_retries_leaves_no_confirmed_set():
         assert client.confirmed is None
         with pytest.raises(NoConfirmedSet):
             await client.run_lap()
+
+
+@pytest.mark.parametrize("lost, reason", [
+    (("PARAM_SET_B",), NackReason.INCOMPLETE),
+    (("PARAM_SET_C",), NackReason.TIMEOUT),
+    (("PARAM_SET_B", "PARAM_SET_C"), NackReason.TIMEOUT),
+], ids=["B lost", "C lost", "B and C lost"])
+async def test_a_lost_set_frame_is_nacked_and_the_write_retried(lost, reason):
+    """With the default ack wait (longer than the ECU's set window) the bridge sees the ECU's
+    answer to the broken first set before it writes the next one."""
+    assert ACK_TIMEOUT_S > ASSEMBLY_TIMEOUT_S
+    faults = FaultInjection(lost_tool_frames={(name, 0) for name in lost})
+    async with connected(faults, sniff=True) as (client, car, sniffer):
+        written = await client.write_params(GOOD)
+        await asyncio.sleep(0.05)
+    codec = Codec()
+    seen = [(t, d) for t, m in sniffer.frames if (d := codec.decode(m)) is not None]
+    writes = [(t, sig["set_id"]) for t, (name, sig) in seen if name == "PARAM_SET_A"]
+    acks = [(t, sig) for t, (name, sig) in seen if name == "PARAM_ACK"]
+    assert written.attempts == 2 and written.set_id == writes[1][1] == car.ecu.active_set_id
+    assert [(sig["set_id"], sig["reason"]) for _, sig in acks] == [
+        (writes[0][1], reason), (written.set_id, NackReason.NONE)]
+    assert acks[0][0] < writes[1][0]  # the NACK came, and was seen, before the retry
+
+
+async def test_a_write_whose_frames_keep_getting_lost_says_so():
+    faults = FaultInjection(lost_tool_frames={("PARAM_SET_C", 0), ("PARAM_SET_C", 1)})
+    async with connected(faults, retries=1) as (client, _, _):
+        with pytest.raises(AckTimeout, match="after 2 attempts") as info:
+            await client.write_params(GOOD)
+        assert client.confirmed is None
+    assert str(info.value).count("rejected TIMEOUT (not complete within 0.5 s") == 2, info.value
+
+
+async def test_a_lost_start_ends_the_lap_as_an_error_and_aborts_it():
+    """START lost on the bus: the ECU stays ARMED and keeps reporting it every 100 ms (so the
+    silence watchdog never fires). The lap must end, not wait for ever."""
+    faults = FaultInjection(lost_tool_frames={("LAP_CMD", 1)})  # ARM is frame 0, START frame 1
+    async with connected(faults, sniff=True) as (client, car, sniffer):
+        await client.write_params(GOOD)
+        t0 = time.monotonic()
+        result = await asyncio.wait_for(client.run_lap(), 5.0)
+        elapsed = time.monotonic() - t0
+        await asyncio.sleep(0.05)
+    assert result.status == "error" and "did not start the lap" in result.reason, result.reason
+    assert "ARMED" in result.reason and result.n_samples == 0
+    assert START_TIMEOUT_S < elapsed < START_TIMEOUT_S + 0.5
+    assert car.ecu.stats.laps_started == 0
+    commands = [(m.data[1] >> 4, m.data[3]) for _, m in sniffer.ids(0x100)]
+    assert commands == [(LapCommand.ARM, 0), (LapCommand.START, 0),
+                        (LapCommand.ABORT, AbortReason.TOOL_ERROR)]
+    assert car.ecu.state == LapState.ABORTED  # not left ARMED, waiting for a START
 
 
 async def test_a_rejected_set_is_not_retried():

@@ -21,7 +21,7 @@ from dbc.database import (
     load_database,
     message,
 )
-from dbc.param_set import PARAM_FRAMES
+from dbc.param_set import ASSEMBLY_TIMEOUT_S, PARAM_FRAMES
 from dbc.theta import THETA_NAMES
 
 CANTOOLS = Path(sys.executable).with_name("cantools")
@@ -174,6 +174,10 @@ def test_the_lap_contract_matches_the_dbc():
     status = message("LAP_STATUS").comment
     assert (f"DEVIATION_LIMIT on the first sample with |e_y| > {FAIL_E_Y:g} m or "
             f"|e_psi| > {FAIL_E_PSI:g} rad") in status
+    # the set window the ECU enforces (and answers REJECTED TIMEOUT when it closes)
+    window = f"{ASSEMBLY_TIMEOUT_S * 1000:.0f} ms"
+    set_a = message("PARAM_SET_A").comment
+    assert f"within {window}." in set_a and f"not complete {window} after" in set_a
     carried = [s for name, _ in PARAM_FRAMES for s in message(name).signal_tree
                if s not in ("set_id", "e2e_crc", "e2e_counter")]
     assert tuple(carried) == THETA_NAMES  # the ECU maps DBC values onto the table by position

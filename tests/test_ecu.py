@@ -35,6 +35,7 @@ from dbc import (
     set_crc,
 )
 from dbc.lap_contract import FAIL_E_PSI, FAIL_E_Y
+from dbc.param_set import ASSEMBLY_TIMEOUT_S
 from dbc.theta import SAFE_THETA_NORMALISED, THETA_NAMES, to_normalised, to_physical
 from sim_ecu.ecu import SAFE_THETA, SimEcu
 from sim_ecu.faults import FaultInjection, SampleSelection
@@ -566,6 +567,28 @@ def test_parameter_set_faults_hit_the_next_set_only(rig, fault):
     second = _ack_or_none(tool, theta, 2)
     assert second["status"] == AckStatus.ACCEPTED
     assert second["set_crc"] == set_crc(2, quantise(theta))
+
+
+@pytest.mark.parametrize("sent", [1, 2], ids=["B and C lost", "C lost"])
+def test_a_set_whose_last_frames_never_come_is_nacked_timeout_when_its_window_closes(rig, sent):
+    """Every set started is answered: without the ECU's own expiry, a set whose PARAM_SET_C was
+    lost was never answered at all (the window was only checked when a later frame came)."""
+    ecu, tool = rig()
+    frames = param_set_frames(tool.codec, physical(GOOD_THETA), 7)
+    since, t0 = tool.mark(), time.monotonic()  # the window opens when the ECU gets A: later
+    for frame in frames[:sent]:
+        tool.bus.send(frame)
+    i, ack = tool.wait_for("PARAM_ACK", lambda s: s["set_id"] == 7, since, timeout=2.0)
+    at = tool.received[i][0] - t0
+    assert (ack["status"], ack["reason"], ack["set_crc"]) == (AckStatus.REJECTED,
+                                                             NackReason.TIMEOUT, 0)
+    assert ASSEMBLY_TIMEOUT_S <= at < ASSEMBLY_TIMEOUT_S + 0.1, at  # as it closes (the bridge
+    # allows 0.1 s: hil_bridge.client.ACK_MARGIN_S)
+    assert ecu.active_set_id == 0  # nothing applied
+    for frame in frames[sent:]:  # the rest of an answered set, arriving late: ignored
+        tool.bus.send(frame)
+    time.sleep(0.1)
+    assert len(tool.frames("PARAM_ACK", since)) == 1
 
 
 def test_frames_for_other_nodes_and_garbage_never_disturb_the_ecu(rig):

@@ -80,7 +80,8 @@ TIMING = guest_timing()
 # the heartbeat is now sent by the kernel, see hil_bridge/heartbeat.py.)
 HEARTBEAT_TIMEOUT_S = TIMING.tolerance(1.0)
 BRIDGE_LEASE_S = TIMING.tolerance(1.0)
-# The bridge's default ack timeout (0.25 s) is as tight; a retry would hide what test 1 checks.
+# The bridge's default ack timeout (0.6 s: the set window + 0.1 s) is as tight; a retry would
+# hide what test 1 checks.
 ACK_TIMEOUT_S = TIMING.tolerance(1.0)
 CHILD_START_S = child_start_timeout()
 LAP_WALL_LIMIT_S = TIMING.hang_guard(60.0)
