@@ -1,4 +1,5 @@
-"""How the limit usage g = log(max|e_y| / 3 m) of one simulated scenario predicts another's.
+"""How the limit usage g = log(max(max|e_y| / 3 m, max|e_ψ| / 0.12 rad)) of one simulated
+scenario predicts another's (g as failure-aware proposals model it, :mod:`tuner.feasibility`).
 
 What a failure-aware model can learn from the simulation about where the car fails (issue 13).
 For each (simulation, "car") pair of scenarios — every perturbed study against nominal, as in
@@ -78,7 +79,8 @@ def main() -> int:
     theta = qmc.Sobol(6, scramble=True, seed=7).random(args.n)
     laps = {name: simulate_scenario(theta, name) for name in dict.fromkeys(sum(PAIRS, ()))}
     done = {name: np.asarray(r.completed) for name, r in laps.items()}
-    g = {name: feasibility_target(r.max_abs_e_y, done[name]) for name, r in laps.items()}
+    g = {name: feasibility_target(r.max_abs_e_y, done[name], r.max_abs_e_psi)
+         for name, r in laps.items()}
 
     out: dict = {"n": args.n, "pairs": {}}
     for sim, car in PAIRS:

@@ -1,11 +1,14 @@
 """What a lap is on the bus, as tool and ECU agree on it: the sample period and counter, the
-telemetry messages of one sample, the deviation limits that make a lap fail (and the one check
-of them, :func:`limit_crossed`), and the tool heartbeat the ECU supervises. Plain Python (no
+telemetry messages of one sample, the deviation limits that make a lap fail (the one check of
+them, :func:`limit_crossed`, and the one measure of how much of them a lap used,
+:func:`limit_usage`), and the tool heartbeat the ECU supervises. Plain Python (no
 cantools, no numpy), so the simulator core can use it; ``tests/test_dbc.py`` checks the
 constants against the DBC's cycle times and comments.
 """
 
 from __future__ import annotations
+
+import math
 
 #: Controller period, s: telemetry sample k is at k·DT (GenMsgCycleTime of TELEM_* = 10 ms).
 DT = 0.01
@@ -44,3 +47,19 @@ def limit_crossed(e_y: float, e_psi: float, fail_e_y: float = FAIL_E_Y,
     if abs(e_psi) > fail_e_psi:
         return "e_psi"
     return None
+
+
+def limit_usage(max_abs_e_y: float, max_abs_e_psi: float | None = None,
+                fail_e_y: float = FAIL_E_Y, fail_e_psi: float = FAIL_E_PSI) -> float:
+    """The share of the deviation limits a lap used: the larger of its peak |e_y| / ``fail_e_y``
+    and its peak |e_ψ| / ``fail_e_psi`` (1: at a limit, above: beyond it — which limit a lap
+    fails on, it is the one it used most of).
+
+    A peak |e_ψ| of None or NaN is unknown (a lap recorded before it was kept): the usage is then
+    the |e_y| share alone (an unknown |e_y| peak, NaN, gives NaN). The one formula of what
+    failure-aware proposals model (:func:`tuner.feasibility.feasibility_target`).
+    """
+    usage = max_abs_e_y / fail_e_y
+    if max_abs_e_psi is not None and not math.isnan(max_abs_e_psi):
+        usage = max(usage, max_abs_e_psi / fail_e_psi)
+    return usage

@@ -131,6 +131,7 @@ class LapResult:
     lap_time: float | None  # s, from the ECU's LAP_STATUS
     n_samples: int  # complete samples recorded (the arrays' length)
     max_abs_e_y: float | None  # over every e_y received, incl. a failing sample
+    max_abs_e_psi: float | None  # over every e_psi received, likewise
     stats: FrameStats
     k: np.ndarray
     e_y: np.ndarray
@@ -155,6 +156,7 @@ class LapResult:
             "ddelta_rms": self.ddelta_rms,
             "lap_time": self.lap_time,
             "max_abs_e_y": self.max_abs_e_y,
+            "max_abs_e_psi": self.max_abs_e_psi,
             "n_samples": self.n_samples,
             "set_id": self.set_id,
             "theta": list(self.theta) if self.theta is not None else None,
@@ -200,6 +202,7 @@ class LapRecorder:
         self._frames = self._duplicated = self._out_of_order = self._stray = 0
         self._failure: LimitCrossing | None = None
         self._max_abs_e_y: float | None = None
+        self._max_abs_e_psi: float | None = None
 
     # -- feeding --------------------------------------------------------------------------
 
@@ -246,6 +249,9 @@ class LapRecorder:
         a = abs(e_y)
         if self._max_abs_e_y is None or a > self._max_abs_e_y:
             self._max_abs_e_y = a
+        a = abs(e_psi)
+        if self._max_abs_e_psi is None or a > self._max_abs_e_psi:
+            self._max_abs_e_psi = a
         if self._failure is None or k < self._failure.k:
             crossed = limit_crossed(e_y, e_psi, self.fail_e_y, self.fail_e_psi)
             if crossed is not None:
@@ -342,6 +348,7 @@ class LapRecorder:
             lap_time=lap_time,
             n_samples=len(ks),
             max_abs_e_y=self._max_abs_e_y,
+            max_abs_e_psi=self._max_abs_e_psi,
             stats=stats,
             **arrays,
         )

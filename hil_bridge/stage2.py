@@ -108,15 +108,16 @@ def tell_result(session, trial_no: int, result):
                             stats=result.stats.as_dict(), note=f"lap aborted: {result.reason}")
     outcome = LAP_TO_OUTCOME.get(result.status, "invalid")
     stats = result.stats.as_dict()
-    peak = result.max_abs_e_y
-    peak = float(peak) if peak is not None and math.isfinite(peak) else None
+    peak, peak_psi = (float(p) if p is not None and math.isfinite(p) else None
+                      for p in (result.max_abs_e_y, result.max_abs_e_psi))
     if outcome == "completed":
         cost, terms = rescore(result, session.config.weights)
         return session.tell(trial_no, "completed", cost=cost, terms=terms,
-                            lap_time=result.lap_time, stats=stats, max_abs_e_y=peak)
+                            lap_time=result.lap_time, stats=stats, max_abs_e_y=peak,
+                            max_abs_e_psi=peak_psi)
     note = None if outcome == "failed" else f"lap {result.status}: {result.reason}"
     return session.tell(trial_no, outcome, lap_time=result.lap_time, stats=stats, note=note,
-                        max_abs_e_y=peak)
+                        max_abs_e_y=peak, max_abs_e_psi=peak_psi)
 
 
 def resolve_abort(session, trial_no: int, *, as_failure: bool, note: str | None = None):

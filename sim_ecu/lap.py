@@ -213,7 +213,9 @@ class LapResults:
     e_psi_rms: np.ndarray
     ddelta_rms: np.ndarray
     lap_time: np.ndarray
+    # peaks over the lap's samples (a failed lap's include its failing sample)
     max_abs_e_y: np.ndarray
+    max_abs_e_psi: np.ndarray
     n_samples: np.ndarray
     dt: float
     traces: list[dict[str, np.ndarray]] | None = None
@@ -228,11 +230,13 @@ class LapResults:
             "ddelta_rms": float(self.ddelta_rms[i]),
             "lap_time": float(self.lap_time[i]),
             "max_abs_e_y": float(self.max_abs_e_y[i]),
+            "max_abs_e_psi": float(self.max_abs_e_psi[i]),
             "n_samples": int(self.n_samples[i]),
         }
 
     def as_dict(self) -> dict[str, np.ndarray]:
-        keys = ("cost", "completed", "e_y_rms", "e_psi_rms", "ddelta_rms", "lap_time", "max_abs_e_y")
+        keys = ("cost", "completed", "e_y_rms", "e_psi_rms", "ddelta_rms", "lap_time",
+                "max_abs_e_y", "max_abs_e_psi")
         return {k: getattr(self, k) for k in keys}
 
 
@@ -261,7 +265,7 @@ def simulate_laps(
     out = LapResults(
         *(np.concatenate([getattr(p, k) for p in parts]) for k in (
             "cost", "completed", "e_y_rms", "e_psi_rms", "ddelta_rms", "lap_time", "max_abs_e_y",
-            "n_samples")),
+            "max_abs_e_psi", "n_samples")),
         dt=setup.control.dt,
         traces=[t for p in parts for t in p.traces] if traces else None,
     )
@@ -367,9 +371,10 @@ def _run_scalar(lap: SingleLap, rec_keys):
     cols = [_COL[k] + 1 for k in rec_keys]  # LapSample has k first
     arr = np.array(rows, dtype=float).reshape(len(rows), len(LapSample._fields))
     rec = {key: arr[:, c, None] for key, c in zip(rec_keys, cols)}  # [step, 1]
-    max_e = np.max(np.abs(arr[:, 1]), initial=0.0)  # the lap's samples, incl. a failing one
+    # the lap's samples, incl. a failing one
+    max_e, max_psi = np.max(np.abs(arr[:, 1:3]), axis=0, initial=0.0)
     return (rec, np.array([lap.n_samples]), np.array([lap.outcome == "completed"]),
-            np.array([lap.lap_time]), np.array([max_e]))
+            np.array([lap.lap_time]), np.array([max_e]), np.array([max_psi]))
 
 
 def _run_batch(loop: ClosedLoop, rec_keys):
@@ -380,20 +385,22 @@ def _run_batch(loop: ClosedLoop, rec_keys):
     rec = {k: np.empty((loop.max_steps + 1, n)) for k in rec_keys}
     n_samples = np.zeros(n, dtype=int)
     lap_time = np.full(n, np.nan)
-    max_e = np.zeros(n)
+    max_e, max_psi = np.zeros(n), np.zeros(n)
     completed = np.zeros(n, dtype=bool)
     ids = np.arange(n)  # cars still running, in the loop's order
     s_prev = np.zeros(n)  # arc length at the previous sample, aligned with ids
     run_max = np.zeros(n)  # max |e_y| over the samples before this one, aligned with ids
+    run_max_psi = np.zeros(n)  # max |e_ψ| likewise
     for k in range(loop.max_steps + 1):
         sample = loop.step()
         for key in rec_keys:
             rec[key][k, ids] = sample[_COL[key]]
-        s_now, abs_e_y = sample[3], np.abs(sample[0])
+        s_now, abs_e_y, abs_e_psi = sample[3], np.abs(sample[0]), np.abs(sample[1])
         done = s_now >= L
         # dbc.lap_contract.limit_crossed, for every car at once
-        finished = done | (abs_e_y > fail) | (np.abs(sample[1]) > fail_psi)
+        finished = done | (abs_e_y > fail) | (abs_e_psi > fail_psi)
         new_max = np.maximum(run_max, abs_e_y)
+        new_max_psi = np.maximum(run_max_psi, abs_e_psi)
         if k == loop.max_steps:
             finished[:] = True
         if finished.any():
@@ -405,16 +412,18 @@ def _run_batch(loop: ClosedLoop, rec_keys):
             )
             # a completed lap's max is over its samples; a failed one's includes the failing sample
             max_e[fin] = np.where(done[finished], run_max[finished], new_max[finished])
+            max_psi[fin] = np.where(done[finished], run_max_psi[finished], new_max_psi[finished])
             keep = ~finished
             if not keep.any():
                 break
-            ids, s_now, new_max = ids[keep], s_now[keep], new_max[keep]
+            ids, s_now = ids[keep], s_now[keep]
+            new_max, new_max_psi = new_max[keep], new_max_psi[keep]
             loop.take(np.flatnonzero(keep))
-        s_prev, run_max = s_now, new_max
-    return rec, n_samples, completed, lap_time, max_e
+        s_prev, run_max, run_max_psi = s_now, new_max, new_max_psi
+    return rec, n_samples, completed, lap_time, max_e, max_psi
 
 
-def _score(rec, n_samples, completed, lap_time, max_e, dt, failure_cost, weights,
+def _score(rec, n_samples, completed, lap_time, max_e, max_psi, dt, failure_cost, weights,
            want_traces) -> LapResults:
     """J and its terms for every car, scored in groups of equal length (the laps of a batch end
     within a few samples of each other, so this is a few calls instead of one per car)."""
@@ -435,4 +444,5 @@ def _score(rec, n_samples, completed, lap_time, max_e, dt, failure_cost, weights
             tr["t"] = np.arange(m) * dt
             traces.append(tr)
     cost = np.where(completed, terms[0], failure_cost)
-    return LapResults(cost, completed, terms[1], terms[2], terms[3], lap_time, max_e, n_samples, dt, traces)
+    return LapResults(cost, completed, terms[1], terms[2], terms[3], lap_time, max_e, max_psi,
+                      n_samples, dt, traces)

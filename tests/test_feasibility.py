@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from scipy.stats import qmc
 
+from dbc.lap_contract import FAIL_E_PSI, FAIL_E_Y, limit_usage
 from tuner.feasibility import (
     FAILED_USAGE,
     UNKNOWN_PEAK_USAGE,
@@ -36,18 +37,44 @@ def data(n_lf: int = 32, n_hf: int = 6, seed: int = 0):
     for X, shift in ((X_lf, 0.0), (X_hf, 0.02)):
         e = peak(X)
         done = e <= 3.0
-        out += [X, cost(X, shift), feasibility_target(e, done, 3.0), done]
+        out += [X, cost(X, shift), feasibility_target(e, done, fail_e_y=3.0), done]
     return out
 
 
 def test_feasibility_target_marks_failures_and_clips():
-    g = feasibility_target([0.3, 2.9, 3.4, float("nan")], [True, True, False, False], 3.0)
+    g = feasibility_target([0.3, 2.9, 3.4, float("nan")], [True, True, False, False], fail_e_y=3.0)
     assert g[0] == pytest.approx(np.log(0.1)) and g[1] < 0
     assert g[2] == g[3] == pytest.approx(np.log(FAILED_USAGE))
-    unknown = feasibility_target([None, float("nan")], [True, True], 3.0)
+    unknown = feasibility_target([None, float("nan")], [True, True], fail_e_y=3.0)
     np.testing.assert_allclose(unknown, np.log(UNKNOWN_PEAK_USAGE))  # told without a peak
     with pytest.raises(ValueError):
         check_p_min(1.0)
+
+
+def test_the_usage_is_the_larger_share_of_either_limit():
+    """A lap fails on |e_y| > 3 m or |e_ψ| > 0.12 rad: its usage is the share of the limit it came
+    nearer to; an unknown |e_ψ| peak (None, NaN, or none given) leaves the |e_y| share alone."""
+    # 0.3 m is 10 % of the 3 m limit, 0.09 rad 75 % of the heading limit: g from e_ψ
+    assert limit_usage(0.3, 0.09) == pytest.approx(0.75)
+    assert limit_usage(2.4, 0.06) == pytest.approx(0.8)  # here the 3 m limit is the nearer one
+    assert limit_usage(0.3, None) == limit_usage(0.3, float("nan")) == pytest.approx(0.1)
+    g = feasibility_target([0.3, 2.4, 0.3, 0.3, 0.3, 0.3],
+                           [True, True, True, True, True, False],
+                           [0.09, 0.06, 0.15, None, float("nan"), 0.01])
+    np.testing.assert_allclose(g, np.log([0.75, 0.8, 0.15 / FAIL_E_PSI, 0.1, 0.1, FAILED_USAGE]))
+    assert g[0] > np.log(0.3 / FAIL_E_Y) and g[2] > 0  # beyond the heading limit: fails
+    # no e_ψ peaks at all (an old LF file or session): the |e_y| share, as before
+    np.testing.assert_allclose(feasibility_target([0.3, 2.4], [True, True]), np.log([0.1, 0.8]))
+    np.testing.assert_allclose(feasibility_target(np.array([0.3]), [True], np.array([np.nan])),
+                               np.log([0.1]))
+    # an unknown |e_y| peak counts as halfway to its limit, or more if the e_ψ peak says so
+    np.testing.assert_allclose(feasibility_target([None, None], [True, True], [0.03, 0.09]),
+                               np.log([UNKNOWN_PEAK_USAGE, 0.75]))
+    # the limits are the caller's to set
+    assert feasibility_target([0.3], [True], [0.09], fail_e_y=0.6, fail_e_psi=0.3)[0] == \
+        pytest.approx(np.log(0.5))
+    with pytest.raises(ValueError, match="max_abs_e_psi"):
+        feasibility_target([0.3, 0.3], [True, True], [0.09])
 
 
 def test_a_region_known_to_fail_is_not_proposed():

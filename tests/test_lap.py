@@ -5,10 +5,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from dbc.lap_contract import FAIL_E_PSI, FAIL_E_Y
+from dbc.lap_contract import FAIL_E_PSI, FAIL_E_Y, limit_usage
 from dbc.theta import THETA_TABLE, to_normalised, to_physical, validate_theta
 from sim_ecu.lap import LapSetup, SingleLap, simulate_laps
 from sim_ecu.scenarios import NOMINAL, SCENARIOS, get_scenario, vehicle_params
+from tuner.feasibility import feasibility_target
 from tuner.objective import SIM_FAILURE_COST, lap_cost
 
 MANUAL = [0.49, 0.42, 0.82, 0.73, 0.32, 0.28]  # the paper's manually tuned θ
@@ -51,11 +52,37 @@ def test_the_heading_limit_fails_a_lap_on_the_batch_and_the_single_path_alike():
         failing = last
     assert (lap.outcome, lap.failed_on, lap.n_samples) == ("failed", "e_psi", single.n_samples[0])
     assert abs(failing.e_psi) > 0.01 and failing.k == lap.n_samples
+    # its peak |e_ψ| is the failing sample's, on both paths
+    assert single.max_abs_e_psi[0] == abs(failing.e_psi)
+    np.testing.assert_allclose(batch.max_abs_e_psi, abs(failing.e_psi), rtol=1e-12)
     # a limit out of reach changes nothing on a lap that stays well inside the default one
     loose = simulate_laps([MANUAL], setup=LapSetup(fail_e_psi=10.0))
     default = simulate_laps([MANUAL])
     assert loose.completed[0] and default.completed[0] and loose.cost[0] == default.cost[0]
     assert FAIL_E_PSI == LapSetup().fail_e_psi
+
+
+def test_a_lap_failing_on_the_heading_limit_has_used_it_up():
+    """A lap that fails on |e_ψ| with |e_y| far inside 3 m used more than all of a limit — its
+    peak |e_ψ| (the failing sample's) says so and the feasibility target sees it: g ≥ 0 for the
+    failed lap, g < 0 for the completed one, which came nearer the heading limit too."""
+    bad = [1.0, 0.0, 0.0, 0.0, 1.0, 1.0]  # weaves beyond the heading limit within seconds
+    lap = SingleLap(np.array([bad]), NOMINAL)
+    while (last := lap.step()) is not None:
+        failing = last
+    assert (lap.outcome, lap.failed_on) == ("failed", "e_psi")
+    batch, single = simulate_laps([MANUAL, bad]), simulate_laps([bad])
+    for r, i in ((batch, 1), (single, 0)):
+        assert not r.completed[i] and r.max_abs_e_y[i] < FAIL_E_Y / 2
+        assert r.max_abs_e_psi[i] == pytest.approx(abs(failing.e_psi), rel=1e-12)
+        assert r.max_abs_e_psi[i] > FAIL_E_PSI
+        assert limit_usage(r.max_abs_e_y[i], r.max_abs_e_psi[i]) > 1.0 > r.max_abs_e_y[i] / FAIL_E_Y
+        assert r.row(i)["max_abs_e_psi"] == r.max_abs_e_psi[i]
+        assert r.as_dict()["max_abs_e_psi"] is r.max_abs_e_psi  # what stage 1 keeps in terms
+    g = feasibility_target(batch.max_abs_e_y, batch.completed, batch.max_abs_e_psi)
+    assert batch.completed.tolist() == [True, False] and g[1] >= 0 > g[0]
+    assert batch.max_abs_e_psi[0] / FAIL_E_PSI > batch.max_abs_e_y[0] / FAIL_E_Y
+    assert g[0] == pytest.approx(np.log(batch.max_abs_e_psi[0] / FAIL_E_PSI))
 
 
 def test_a_lap_beyond_the_time_limit_fails_on_time():
@@ -71,7 +98,8 @@ def test_batch_results_equal_single_results():
     batch = simulate_laps(thetas)
     for i, th in enumerate(thetas):
         single = simulate_laps([th])
-        for key in ("cost", "completed", "e_y_rms", "lap_time", "max_abs_e_y", "n_samples"):
+        for key in ("cost", "completed", "e_y_rms", "lap_time", "max_abs_e_y", "max_abs_e_psi",
+                    "n_samples"):
             a, b = getattr(batch, key)[i], getattr(single, key)[0]
             if isinstance(a, (float, np.floating)) and np.isnan(a):
                 assert np.isnan(b)
@@ -85,6 +113,9 @@ def test_cost_recomputed_from_traces_equals_the_reported_cost():
     tr = r.traces[0]
     assert set(tr) >= {"t", "s", "x", "y", "v", "e_y", "e_psi", "delta"}
     assert len(tr["t"]) == r.n_samples[0]
+    # a completed lap's peaks are over its samples
+    assert (r.max_abs_e_y[0], r.max_abs_e_psi[0]) == (np.max(np.abs(tr["e_y"])),
+                                                      np.max(np.abs(tr["e_psi"])))
     assert lap_cost(tr["e_y"], tr["e_psi"], tr["delta"], r.dt) == pytest.approx(r.cost[0], rel=1e-12)
     assert np.allclose(np.diff(tr["t"]), 0.01)
 

@@ -79,6 +79,8 @@ def test_completed_lap_through_the_codec_scores_like_the_simulation(lap):
     assert res.stats.lost_samples == res.stats.duplicated == res.stats.out_of_order == 0
     assert res.set_id == 7 and res.theta == tuple(THETA)
     assert res.max_abs_e_y == pytest.approx(np.max(np.abs([s.e_y for s in samples])), abs=1e-4)
+    assert res.max_abs_e_psi == pytest.approx(np.max(np.abs([s.e_psi for s in samples])), abs=1e-5)
+    assert res.summary()["max_abs_e_psi"] == res.max_abs_e_psi
     # J is exactly the one cost function over the arrays the result returns
     t = cost_terms(res.e_y, res.e_psi, res.delta, 0.01)
     assert (res.cost, res.e_y_rms, res.e_psi_rms, res.ddelta_rms) == (
@@ -187,6 +189,7 @@ def test_deviation_beyond_3_m_fails_the_lap_without_the_ecu():
     res = rec.result("completed", lap_time=0.2)
     assert res.status == "failed" and "DEVIATION_LIMIT" in res.reason
     assert res.cost is None and res.max_abs_e_y == pytest.approx(3.2)
+    assert res.max_abs_e_psi == 0.0
     assert res.n_samples == 20  # samples are still there for plots
 
 
@@ -206,6 +209,10 @@ def test_heading_beyond_the_limit_fails_the_lap_from_decoded_frames():
     res = rec.result("completed", lap_time=0.2)
     assert res.status == "failed" and res.cost is None
     assert res.reason == "DEVIATION_LIMIT (bridge: |e_psi| = 0.130 rad at k = 12)"
+    # the peaks are over every sample received, the failing one included
+    assert res.max_abs_e_psi == pytest.approx(0.13, abs=1e-5)
+    assert res.max_abs_e_y == pytest.approx(3.5)
+    assert res.summary()["max_abs_e_psi"] == res.max_abs_e_psi
     # below the limit it is an ordinary lap; a looser limit lets the same frames complete
     loose = LapRecorder(fail_e_psi=0.2, fail_e_y=4.0)
     feed_frames(loose, frames)
@@ -228,6 +235,11 @@ def test_a_real_weaving_lap_fails_on_the_heading_limit_at_the_simulators_failing
     # an ECU that does not enforce it reports COMPLETED; the bridge still fails the lap
     res = rec.result("completed", lap_time=single.lap_time)
     assert res.status == "failed" and res.cost is None and "|e_psi|" in res.reason
+    # its peak |e_ψ| is the failing sample's, as the simulated lap reports it
+    sim = simulate_laps(WEAVING[None, :], sc.params, effects=sc.effects)
+    assert res.max_abs_e_psi == pytest.approx(abs(samples[-1].e_psi), abs=1e-5)
+    assert res.max_abs_e_psi > FAIL_E_PSI
+    assert res.max_abs_e_psi == pytest.approx(sim.max_abs_e_psi[0], abs=1e-5)
     # the bridge's own abort after it saw the crossing (a replayed log) is a failure too
     aborted = rec.result("aborted", reason="TOOL_SAFETY")
     assert aborted.status == "failed" and aborted.reason == rec.failure.reason(aborted=True)

@@ -72,6 +72,7 @@ def test_replay_keeps_a_failed_lap_failed(live_laps):
     assert lap.result.status == "failed" and lap.result.cost is None
     assert lap.result.reason == live.reason == "DEVIATION_LIMIT"  # the ECU's, on the heading
     assert abs(lap.result.e_psi[-1]) > FAIL_E_PSI and lap.result.max_abs_e_y < FAIL_E_Y
+    assert lap.result.max_abs_e_psi == live.max_abs_e_psi == abs(lap.result.e_psi[-1])
 
 
 def test_replay_fails_a_lap_beyond_the_heading_limit_that_the_ecu_did_not_fail(tmp_path):

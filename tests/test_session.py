@@ -652,6 +652,60 @@ def test_failure_aware_request_carries_peaks_p_min_and_the_envelope_box(tmp_path
     s.close()
 
 
+def test_failure_aware_targets_use_the_peak_heading_where_it_is_known(tmp_path, proposer):
+    """The usage is the share of the nearer limit, |e_y| / 3 m or |e_ψ| / 0.12 rad; LF points and
+    trials without a peak |e_ψ| keep the |e_y| share."""
+    lf = make_lf()
+    n = len(lf.cost)
+    lf.terms["max_abs_e_y"] = np.full(n, 0.3)
+    lf.terms["max_abs_e_psi"] = np.full(n, 0.06)  # half the heading limit: nearer than 0.3 m
+    lf.terms["max_abs_e_psi"][0] = np.nan  # not known for this run
+    s = Session.create(tmp_path / "psi.db", SessionConfig(), proposer=proposer)
+    s.set_lf_data(lf)
+    drive(s, "completed", cost=0.2, max_abs_e_y=0.3, max_abs_e_psi=0.09)
+    drive(s, "completed", cost=0.25, max_abs_e_y=0.6)  # told without its peak |e_ψ|
+    drive(s, "failed", max_abs_e_y=0.4, max_abs_e_psi=0.125)  # failed on the heading limit
+    with pytest.raises(SessionError, match="negative"):
+        drive(s, "completed", cost=0.2, max_abs_e_y=0.3, max_abs_e_psi=-0.1)
+    s.tell(4, "abandoned", note="told a negative peak")
+    s.propose()
+    call = proposer.calls[-1]
+    np.testing.assert_allclose(call["G_lf"][:-1], np.log([0.1] + [0.5] * (n - 2)))
+    assert call["G_lf"][-1] == pytest.approx(np.log(FAILED_USAGE))
+    np.testing.assert_allclose(call["G_hf"], np.log([0.75, 0.2, FAILED_USAGE]))
+    assert [s.trial(i).max_abs_e_psi for i in (1, 2, 3)] == [0.09, None, 0.125]
+    s.close()
+    with Session.open(tmp_path / "psi.db", readonly=True) as r:
+        assert r.trial(3).max_abs_e_psi == 0.125 and r.trial(3).to_dict()["max_abs_e_psi"] == 0.125
+        np.testing.assert_allclose(r.feasibility_data()[1], np.log([0.75, 0.2, FAILED_USAGE]))
+
+
+def test_a_schema_2_file_is_upgraded_and_its_old_trials_keep_the_e_y_share(tmp_path, proposer):
+    """A file of the release before the peak |e_ψ| was kept: reading works, a writable open adds
+    the column; its trials have no peak |e_ψ| and count with their |e_y| share, new ones with
+    both."""
+    p = tmp_path / "v2.db"
+    with Session.create(p, proposer=proposer) as s:
+        s.set_lf_data(make_lf())
+        drive(s, "completed", cost=0.2, max_abs_e_y=0.6)
+    conn = sqlite3.connect(p)
+    conn.execute("ALTER TABLE trials DROP COLUMN max_abs_e_psi")
+    conn.execute("UPDATE meta SET value='2' WHERE key='schema_version'")
+    conn.commit()
+    conn.close()
+    with Session.open(p, readonly=True) as r:
+        assert r.trial(1).max_abs_e_psi is None and r.trial(1).max_abs_e_y == pytest.approx(0.6)
+    with Session.open(p, proposer=proposer) as s:
+        assert s.trial(1).max_abs_e_psi is None
+        drive(s, "completed", cost=0.2, max_abs_e_y=0.3, max_abs_e_psi=0.09)
+        assert s.trial(2).max_abs_e_psi == pytest.approx(0.09)
+        np.testing.assert_allclose(s.feasibility_data()[1], np.log([0.2, 0.75]))
+    conn = sqlite3.connect(p)
+    assert conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()[0] == \
+        str(store.SCHEMA_VERSION) == "3"
+    conn.close()
+
+
 def test_fixed_failure_handling_asks_the_paper_proposal(tmp_path, proposer):
     s = Session.create(tmp_path / "fx.db", SessionConfig(failure_handling="fixed"),
                        proposer=proposer)
@@ -676,6 +730,7 @@ def test_a_schema_1_file_is_upgraded_and_its_config_reads_as_fixed(tmp_path, pro
     conn.execute("UPDATE meta SET value=? WHERE key='config'", (json.dumps(cfg),))
     conn.execute("ALTER TABLE trials DROP COLUMN max_abs_e_y")
     conn.execute("ALTER TABLE trials DROP COLUMN p_complete")
+    conn.execute("ALTER TABLE trials DROP COLUMN max_abs_e_psi")
     conn.execute("UPDATE meta SET value='1' WHERE key='schema_version'")
     conn.commit()
     conn.close()

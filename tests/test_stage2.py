@@ -5,8 +5,9 @@ from __future__ import annotations
 from pathlib import Path
 
 from hil_bridge.client import EcuClient
+from hil_bridge.recorder import LapRecorder
 from hil_bridge.simulated_car import open_embedded_bus
-from hil_bridge.stage2 import drive_trial, write_trial
+from hil_bridge.stage2 import drive_trial, tell_result, write_trial
 from tuner.session import Session, SessionConfig
 
 
@@ -26,6 +27,8 @@ async def test_a_long_gc_pass_during_the_lap_does_not_lose_the_heartbeat(
             await client.close()
     assert result.status == "completed" and told.status == "completed", result.reason
     assert told.cost is not None and (tmp_path / f"lap_{trial.number:03d}.mcap").exists()
+    assert (told.max_abs_e_y, told.max_abs_e_psi) == (result.max_abs_e_y, result.max_abs_e_psi)
+    assert 0.0 < told.max_abs_e_psi < 0.12
     assert len(long_gc_passes) >= 5 and max(long_gc_passes) < 0.1, long_gc_passes
 
 
@@ -52,3 +55,21 @@ async def test_a_lap_that_cannot_be_driven_is_told_invalid_not_left_running(tmp_
             await client.close()
         after = session.trial(trial.number)
     assert after.status == "invalid" and "bus off" in (after.note or "")
+
+
+def test_a_lap_failed_on_the_heading_limit_is_told_with_both_peaks(tmp_path: Path) -> None:
+    """What failure-aware proposals model needs the lap's peak |e_ψ| as well as its |e_y|."""
+    rec = LapRecorder()
+    for k in range(20):
+        e_psi = 0.13 if k == 12 else 0.01  # beyond the heading limit once; |e_y| stays at 0.2 m
+        rec.feed("TELEM_TRACKING", {"sample_counter": k, "e_y": 0.2, "e_psi": e_psi}, 0.0)
+        rec.feed("TELEM_STEER", {"sample_counter": k, "delta": 0.0}, 0.0)
+        rec.feed("TELEM_PROGRESS", {"sample_counter": k, "progress": 1.0, "speed": 20.0}, 0.0)
+    result = rec.result("completed", lap_time=0.2)
+    assert result.status == "failed"
+    with Session.create(tmp_path / "s.db", SessionConfig(scenario="nominal")) as session:
+        trial = session.add_baseline("baseline-manual")
+        session.mark_running(trial.number)
+        told = tell_result(session, trial.number, result)
+    assert told.status == "failed"
+    assert (told.max_abs_e_y, told.max_abs_e_psi) == (0.2, 0.13)

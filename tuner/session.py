@@ -439,14 +439,17 @@ class Session:
         in the same order (what failure-aware proposals model, :mod:`tuner.feasibility`)."""
         lf = self._db.execute(
             "SELECT completed, terms FROM lf_points ORDER BY idx").fetchall()
-        peak_lf = [json.loads(r["terms"]).get("max_abs_e_y") for r in lf]
+        terms_lf = [json.loads(r["terms"]) for r in lf]
         hf = self._db.execute(
-            "SELECT status, max_abs_e_y FROM trials WHERE status IN ('completed', 'failed') "
-            "ORDER BY number"
+            "SELECT status, max_abs_e_y, max_abs_e_psi FROM trials "
+            "WHERE status IN ('completed', 'failed') ORDER BY number"
         ).fetchall()
-        return (feasibility_target(peak_lf, [bool(r["completed"]) for r in lf]),
+        return (feasibility_target([t.get("max_abs_e_y") for t in terms_lf],
+                                   [bool(r["completed"]) for r in lf],
+                                   [t.get("max_abs_e_psi") for t in terms_lf]),
                 feasibility_target([r["max_abs_e_y"] for r in hf],
-                                   [r["status"] == "completed" for r in hf]))
+                                   [r["status"] == "completed" for r in hf],
+                                   [r["max_abs_e_psi"] for r in hf]))
 
     def propose(self) -> Trial:
         """The next θ to drive, committed as ``pending`` before it is returned.
@@ -563,6 +566,7 @@ class Session:
         note: str | None = None,
         stats: Mapping[str, Any] | None = None,
         max_abs_e_y: float | None = None,
+        max_abs_e_psi: float | None = None,
     ) -> Trial:
         """Record the outcome of an open trial (or settle an interrupted one, e.g. from its log).
 
@@ -571,7 +575,8 @@ class Session:
         the configured weights applied to them. ``failed`` feeds the configured failure cost to
         the model (a measured ``cost`` is kept for reference). ``abandoned`` needs a ``note`` with
         the reason. ``invalid`` marks a lap whose telemetry lost frames (pass ``stats``).
-        ``max_abs_e_y`` is the lap's peak |e_y| (m), what failure-aware proposals model.
+        ``max_abs_e_y`` and ``max_abs_e_psi`` are the lap's peak |e_y| (m) and |e_ψ| (rad): the
+        share of the limits it used is what failure-aware proposals model.
         """
         conn = self._writable()
         if outcome not in OUTCOMES:
@@ -582,6 +587,9 @@ class Session:
         peak_v = None if max_abs_e_y is None else finite(max_abs_e_y, "peak |e_y|")
         if peak_v is not None and peak_v < 0:
             raise SessionError(f"peak |e_y| cannot be negative, got {peak_v}")
+        peak_psi = None if max_abs_e_psi is None else finite(max_abs_e_psi, "peak |e_psi|")
+        if peak_psi is not None and peak_psi < 0:
+            raise SessionError(f"peak |e_psi| cannot be negative, got {peak_psi}")
         stats_json = None if stats is None else json_text(dict(stats), "frame statistics")
         if outcome == "completed":
             if cost_v is None:
@@ -611,7 +619,7 @@ class Session:
                 )
             conn.execute(
                 "UPDATE trials SET status=?, cost=?, model_cost=?, e_y_rms=?, e_psi_rms=?, "
-                "ddelta_rms=?, lap_time=?, max_abs_e_y=?, note=COALESCE(?, note), "
+                "ddelta_rms=?, lap_time=?, max_abs_e_y=?, max_abs_e_psi=?, note=COALESCE(?, note), "
                 "stats=COALESCE(?, stats), finished_at=? WHERE number=?",
                 (
                     outcome,
@@ -620,6 +628,7 @@ class Session:
                     *(term_v or (None, None, None)),
                     lap_v,
                     peak_v,
+                    peak_psi,
                     note,
                     stats_json,
                     now_iso(),

@@ -160,6 +160,7 @@ class Trial:
     ddelta_rms: float | None = None
     lap_time: float | None = None
     max_abs_e_y: float | None = None
+    max_abs_e_psi: float | None = None
     pred_mean: float | None = None
     pred_std: float | None = None
     acq_value: float | None = None

@@ -4,7 +4,7 @@ Why SQLite: one file the operator can copy, readable while the console writes it
 commit durable before the next step acts on it (``synchronous=FULL``) — the session engine's
 "write before act" rule is only as good as the commit it relies on.
 
-Layout (schema version 1):
+Layout (schema version 3; columns added since version 1: :data:`ADDED_COLUMNS`):
 - ``meta(key, value)``: ``app`` (identifies the file), ``schema_version``, ``created_at``,
   ``created_with`` (hil-tuner version), ``config`` (JSON), ``lf`` (JSON metadata of the LF set).
 - ``lf_points``: the fixed low-fidelity data set, one row per stage-1 run.
@@ -28,10 +28,11 @@ from pathlib import Path
 from dbc.errors import HilTunerError
 
 APP_ID = "hil-tuner-session"
-SCHEMA_VERSION = 2
+SCHEMA_VERSION = 3
 #: Columns added since schema 1, with their SQL type: a writable open adds them to an older file.
 ADDED_COLUMNS: dict[int, tuple[tuple[str, str, str], ...]] = {
     2: (("trials", "max_abs_e_y", "REAL"), ("trials", "p_complete", "REAL")),
+    3: (("trials", "max_abs_e_psi", "REAL"),),
 }
 
 STATUSES = ("pending", "running", "completed", "failed", "abandoned", "interrupted", "invalid")
@@ -62,6 +63,7 @@ CREATE TABLE trials (
     ddelta_rms   REAL,
     lap_time     REAL,
     max_abs_e_y  REAL,                  -- the lap's peak |e_y| in m (of a failed lap: at its end)
+    max_abs_e_psi REAL,                 -- the lap's peak |e_psi| in rad (likewise)
     pred_mean    REAL,
     pred_std     REAL,
     acq_value    REAL,

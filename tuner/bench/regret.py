@@ -6,10 +6,12 @@ trial draws ``n_init`` uniformly random initial HF points (seeded by the trial n
 every method; then each method proposes and evaluates until ``n_hf`` HF evaluations (initial points
 included) — AR1GP-BO and NARGP-BO on LF + HF data, SFGP-BO on HF data only, and ``ar1_fa`` /
 ``ar1_fa_c``: AR1GP-BO with failure-aware proposals (:mod:`tuner.feasibility`; they need the LF
-set's peak |e_y|), J modelled with the fixed failure cost / on completed laps only.
+set's peak |e_y|, and use its peak |e_ψ| where it has one), J modelled with the fixed failure
+cost / on completed laps only.
 Simple regret after q evaluations = (best HF cost among the first q) − J*; the failed HF laps of
 each trial's proposals (the shared initial points not counted) are reported too. The tuner only
-sees objectives as functions: ``hf_lap(θ [n, d])`` returns {"cost", "completed", "max_abs_e_y"}.
+sees objectives as functions: ``hf_lap(θ [n, d])`` returns {"cost", "completed", "max_abs_e_y"}
+and, optionally, "max_abs_e_psi" (without it the HF target is the |e_y| share alone).
 """
 
 from __future__ import annotations
@@ -59,7 +61,7 @@ def bo_trial(
         out = hf_lap(theta)
         done = np.asarray(out["completed"], dtype=bool)
         return (np.asarray(out["cost"], dtype=float), done,
-                feasibility_target(out["max_abs_e_y"], done))
+                feasibility_target(out["max_abs_e_y"], done, out.get("max_abs_e_psi")))
 
     X = np.array(X_init, dtype=float)
     Y, done, G = lap(X)

@@ -115,7 +115,9 @@ def run(args: argparse.Namespace) -> int:
             if "max_abs_e_y" not in lf.terms:
                 raise UserError(f"failure-aware methods: the LF set of {s} has no max_abs_e_y "
                                 "(re-run stage 1)")
-            G_lf = feasibility_target(lf.terms["max_abs_e_y"], lf.completed)
+            # an LF set from before the peak |e_ψ| was recorded: the |e_y| share alone
+            G_lf = feasibility_target(lf.terms["max_abs_e_y"], lf.completed,
+                                      lf.terms.get("max_abs_e_psi"))
         res = regret_study(hf, lf.theta, lf.cost, j_star, methods=todo, trials=args.trials,
                            n_init=args.n_init, n_hf=args.n_hf, seed=args.seed,
                            progress=lambda msg: print("  " + msg, file=sys.stderr, flush=True),
