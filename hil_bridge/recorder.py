@@ -165,6 +165,12 @@ class LapResult:
         }
 
 
+
+def _peak(peak: float | None, value: float) -> float:
+    """The running peak of |value| (None: no sample yet)."""
+    a = abs(value)
+    return a if peak is None or a > peak else peak
+
 class LapRecorder:
     """Collects the telemetry of ONE lap (make a new recorder per lap)."""
 
@@ -246,12 +252,8 @@ class LapRecorder:
         return ref + step
 
     def _watch(self, k: int, e_y: float, e_psi: float) -> None:
-        a = abs(e_y)
-        if self._max_abs_e_y is None or a > self._max_abs_e_y:
-            self._max_abs_e_y = a
-        a = abs(e_psi)
-        if self._max_abs_e_psi is None or a > self._max_abs_e_psi:
-            self._max_abs_e_psi = a
+        self._max_abs_e_y = _peak(self._max_abs_e_y, e_y)
+        self._max_abs_e_psi = _peak(self._max_abs_e_psi, e_psi)
         if self._failure is None or k < self._failure.k:
             crossed = limit_crossed(e_y, e_psi, self.fail_e_y, self.fail_e_psi)
             if crossed is not None:

@@ -8,6 +8,7 @@ from hil_bridge.client import EcuClient
 from hil_bridge.recorder import LapRecorder
 from hil_bridge.simulated_car import open_embedded_bus
 from hil_bridge.stage2 import drive_trial, tell_result, write_trial
+from tests.test_recorder import telemetry_signals
 from tuner.session import Session, SessionConfig
 
 
@@ -62,9 +63,8 @@ def test_a_lap_failed_on_the_heading_limit_is_told_with_both_peaks(tmp_path: Pat
     rec = LapRecorder()
     for k in range(20):
         e_psi = 0.13 if k == 12 else 0.01  # beyond the heading limit once; |e_y| stays at 0.2 m
-        rec.feed("TELEM_TRACKING", {"sample_counter": k, "e_y": 0.2, "e_psi": e_psi}, 0.0)
-        rec.feed("TELEM_STEER", {"sample_counter": k, "delta": 0.0}, 0.0)
-        rec.feed("TELEM_PROGRESS", {"sample_counter": k, "progress": 1.0, "speed": 20.0}, 0.0)
+        for name, sig in telemetry_signals(k, 0.2, e_psi, 0.0, 1.0, 20.0):
+            rec.feed(name, sig, 0.0)
     result = rec.result("completed", lap_time=0.2)
     assert result.status == "failed"
     with Session.create(tmp_path / "s.db", SessionConfig(scenario="nominal")) as session:
