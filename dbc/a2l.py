@@ -318,8 +318,15 @@ def render_a2l(theta_table: Sequence) -> str:
     return "\n".join(out) + "\n"
 
 
-def main() -> None:  # python -m dbc.a2l: regenerate the shipped file
+def main(argv: list[str] | None = None) -> None:  # python -m dbc.a2l: regenerate the shipped file
+    import argparse
+
     from dbc.theta import THETA_TABLE
+
+    argparse.ArgumentParser(
+        prog="python -m dbc.a2l",
+        description=f"Regenerate dbc/{A2L_FILE} from the θ table (run after changing it).",
+    ).parse_args(argv)
 
     path = Path(__file__).with_name(A2L_FILE)
     path.write_text(render_a2l(THETA_TABLE), encoding="ascii")

@@ -62,8 +62,10 @@ def add_theta_arg(p: argparse.ArgumentParser, required: bool = True) -> None:
 def theta_table_help() -> str:
     from dbc.theta import THETA_TABLE
 
-    rows = [f"  θ{i + 1} {t.name:6s} {t.low:g}…{t.high:g} {t.unit:10s} {t.meaning}"
-            for i, t in enumerate(THETA_TABLE)]
+    ranges = [f"{t.low:g}…{t.high:g} {t.unit}" for t in THETA_TABLE]
+    width = max(map(len, ranges))
+    rows = [f"  θ{i + 1} {t.name:6s} {r:{width}s}  {t.meaning}"
+            for i, (t, r) in enumerate(zip(THETA_TABLE, ranges))]
     return "θ normalised [0,1] maps linearly to:\n" + "\n".join(rows)
 
 

@@ -63,7 +63,7 @@ from dbc import (
 )
 from dbc.envelope import Envelope
 from dbc.errors import HilTunerError
-from dbc.lap_contract import DT, TELEMETRY_MESSAGES
+from dbc.lap_contract import DT, FAIL_E_PSI, TELEMETRY_MESSAGES
 from dbc.param_set import ASSEMBLY_TIMEOUT_S
 from dbc.theta import to_normalised, to_physical, validate_theta
 from hil_bridge.heartbeat import (
@@ -296,12 +296,15 @@ class EcuClient:
         writer: Any = None,
         heartbeat: str = "auto",
         loop_stale_s: float = LOOP_STALE_S,
+        fail_e_psi: float = FAIL_E_PSI,
     ) -> None:
         """``writer``: None to write θ with the DBC's PARAM_SET handshake, or another write path
         (:class:`~hil_bridge.xcp_writer.XcpParamWriter`: XCP on CAN with an A2L).
         ``ack_timeout``: PARAM_ACK wait per attempt; one shorter than the ECU's set window
         (:data:`~dbc.param_set.ASSEMBLY_TIMEOUT_S`) takes a set whose last frames were lost for
-        an unanswered one (retried all the same, reported as "no PARAM_ACK")."""
+        an unanswered one (retried all the same, reported as "no PARAM_ACK").
+        ``fail_e_psi``: the heading limit the bridge enforces itself (the contract's, by default;
+        |e_y| > 3 m always fails). Raised only to study a car whose own rule differs."""
         if ack_timeout <= 0 or heartbeat_period <= 0 or loop_stale_s <= 0:
             raise ValueError("ack_timeout, heartbeat_period and loop_stale_s must be > 0")
         if heartbeat not in HEARTBEAT_KINDS:
@@ -314,6 +317,7 @@ class EcuClient:
         self.ack_timeout = float(ack_timeout)
         self.retries = int(retries)
         self.max_lost = int(max_lost)
+        self.fail_e_psi = float(fail_e_psi)
         self.heartbeat_period = float(heartbeat_period)
         self.heartbeat_kind = heartbeat
         #: how long the event loop may stall before the heartbeat stops (the kernel's lease)
@@ -770,6 +774,7 @@ class EcuClient:
             recorder=LapRecorder(
                 set_id=confirmed.set_id, theta=confirmed.theta,
                 theta_physical=confirmed.theta_physical, max_lost=self.max_lost,
+                fail_e_psi=self.fail_e_psi,
                 # the lap's window: no sample beyond the timeout (plus a second) can be genuine
                 max_samples=(MAX_LAP_SAMPLES if timeout is None
                              else min(MAX_LAP_SAMPLES, math.ceil(timeout / DT) + 100)),

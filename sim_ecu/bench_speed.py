@@ -13,9 +13,16 @@ import time
 
 import numpy as np
 
-from sim_ecu.lap import simulate_laps
+from dbc.theta import SAFE_THETA_NORMALISED
+from sim_ecu.lap import simulate_scenario
 
-MANUAL = np.array([0.49, 0.42, 0.82, 0.73, 0.32, 0.28])
+MANUAL = np.array(SAFE_THETA_NORMALISED)
+SCENARIO = "nominal"  # with the simulation's actuator and sensor model, as every study runs
+
+
+def one_lap(theta):
+    """One lap per θ (day 0): the unit measured here. A scenario's J is ``NOISE_DAYS`` such laps."""
+    return simulate_scenario(theta, SCENARIO, days=1)
 
 
 def reference_loop_s(n: int = 3_000_000) -> float:
@@ -31,17 +38,17 @@ def reference_loop_s(n: int = 3_000_000) -> float:
 def sim_speed(batch: int = 1024, repeats: int = 5, seed: int = 0) -> dict:
     rng = np.random.default_rng(seed)
     thetas = np.clip(MANUAL + 0.03 * rng.standard_normal((batch, 6)), 0.0, 1.0)
-    simulate_laps(MANUAL[None, :])  # warm caches (track, plan)
+    one_lap(MANUAL[None, :])  # warm caches (track, plan)
     single, lap_time = [], 0.0
     for _ in range(max(repeats, 3) * 3):
         t0 = time.perf_counter()
-        r = simulate_laps(MANUAL[None, :])
+        r = one_lap(MANUAL[None, :])
         single.append(time.perf_counter() - t0)
         lap_time = float(r.lap_time[0])
     batch_s, completed = [], 0.0
     for _ in range(repeats):
         t0 = time.perf_counter()
-        rb = simulate_laps(thetas)
+        rb = one_lap(thetas)
         batch_s.append(time.perf_counter() - t0)
         completed = float(np.mean(rb.completed))
     single_med = statistics.median(single)

@@ -37,11 +37,11 @@ from sim_ecu.controller import (
 )
 from sim_ecu.matcher import ReferenceTable, curvature_at, match
 from sim_ecu.planner import plan_speed
-from sim_ecu.scenarios import NOMINAL, PlantEffects, get_scenario
+from sim_ecu.scenarios import NOISE_DAYS, NOMINAL, SIM_EFFECTS, PlantEffects, get_scenario
 from sim_ecu.track import TrackSpec, default_track
 from sim_ecu.vehicle import Drivetrain, VehicleParams, derivative_kernel
 from sim_ecu.xp import SCALAR, VEC
-from tuner.objective import DEFAULT_WEIGHTS, SIM_FAILURE_COST, cost_rows
+from tuner.objective import DEFAULT_WEIGHTS, SIM_FAILURE_COST, cost_rows, model_cost
 
 TRACE_KEYS = ("t", "s", "x", "y", "v", "e_y", "e_psi", "delta")
 
@@ -51,7 +51,11 @@ class LapSetup:
     """Everything about a lap that is not the plant or θ: track, plan, controller settings."""
 
     track: TrackSpec = TrackSpec()
-    grip_fraction: float = 0.80
+    #: the plan's share of the nominal grip: "near the friction limit" (the paper), chosen by
+    #: measurement so that Tab. 1's perturbations give real fidelity gaps (README, "The tuning
+    #: problem"); at 0.85 study3's optimum is within 0.004 of nominal's J*, at 0.90 the nominal
+    #: car completes few laps
+    grip_fraction: float = 0.88
     control: ControllerConfig = ControllerConfig()
     fail_e_y: float = FAIL_E_Y
     fail_e_psi: float = FAIL_E_PSI
@@ -116,7 +120,7 @@ class ClosedLoop:
         self,
         theta,
         params: VehicleParams,
-        effects: PlantEffects = PlantEffects(),
+        effects: PlantEffects = SIM_EFFECTS,
         setup: LapSetup = LapSetup(),
         scalar: bool | None = None,
     ) -> None:
@@ -244,14 +248,16 @@ def simulate_laps(
     theta,
     params: VehicleParams = NOMINAL,
     *,
-    effects: PlantEffects = PlantEffects(),
+    effects: PlantEffects = SIM_EFFECTS,
     setup: LapSetup = LapSetup(),
     failure_cost: float = SIM_FAILURE_COST,
     weights: tuple[float, float, float] = DEFAULT_WEIGHTS,
     traces: bool = False,
     batch: int = 1024,
 ) -> LapResults:
-    """One flying lap for every row of ``theta`` [n, 6] (normalised) on the plant ``params``.
+    """One flying lap for every row of ``theta`` [n, 6] (normalised) on the plant ``params``, with
+    the simulation's actuator and sensor model unless ``effects`` says otherwise (so
+    ``simulate_laps(theta)`` is the nominal scenario).
 
     Batches run vectorised (``batch`` cars at a time); a single θ runs on the scalar path. The
     result is the same either way. A failed lap reports its RMS terms up to the failure but
@@ -272,10 +278,37 @@ def simulate_laps(
     return out
 
 
-def simulate_scenario(theta, scenario: str, **kwargs) -> LapResults:
-    """:func:`simulate_laps` on a named scenario's plant (its parameters and its effects)."""
+def simulate_scenario(theta, scenario: str, *, days: int = NOISE_DAYS,
+                      failure_cost: float = SIM_FAILURE_COST, **kwargs) -> LapResults:
+    """A named scenario's cost of each θ: one lap on each of ``days`` noise days of its plant.
+
+    J is the mean over the days, and θ counts as completed only if every day's lap completes
+    (otherwise J = ``failure_cost``): the expected cost of a θ that survives the sensor noise,
+    not one lucky realisation of it. With a single day the optima sit on feasible needles whose
+    neighbours fail, and the integral gain runs to the top of any range (README, "The tuning
+    problem"). Peaks are the worst day's, the other terms the days' means; traces are day 0's,
+    which is the lap :class:`~sim_ecu.ecu.SimEcu` drives.
+    """
+    if days < 1:
+        raise ValueError(f"days must be ≥ 1, got {days}")
     sc = get_scenario(scenario)
-    return simulate_laps(theta, sc.params, effects=sc.effects, **kwargs)
+    laps = [simulate_laps(theta, sc.params, effects=sc.effects.on_day(d), failure_cost=failure_cost,
+                          **kwargs) for d in range(days)]
+    if days == 1:
+        return laps[0]
+    completed = np.logical_and.reduce([r.completed for r in laps])
+    mean = {k: np.mean([getattr(r, k) for r in laps], axis=0)
+            for k in ("e_y_rms", "e_psi_rms", "ddelta_rms", "lap_time")}
+    return LapResults(
+        cost=np.where(completed, np.mean([r.cost for r in laps], axis=0), failure_cost),
+        completed=completed,
+        **mean,
+        max_abs_e_y=np.max([r.max_abs_e_y for r in laps], axis=0),
+        max_abs_e_psi=np.max([r.max_abs_e_psi for r in laps], axis=0),
+        n_samples=laps[0].n_samples,
+        dt=laps[0].dt,
+        traces=laps[0].traces,
+    )
 
 
 def _run(theta, params, effects, setup, failure_cost, weights, want_traces) -> LapResults:
@@ -320,7 +353,7 @@ class SingleLap:
     names it) or ``"time"`` (the lap time limit).
     """
 
-    def __init__(self, theta, params: VehicleParams, effects: PlantEffects = PlantEffects(),
+    def __init__(self, theta, params: VehicleParams, effects: PlantEffects = SIM_EFFECTS,
                  setup: LapSetup = LapSetup()) -> None:
         self.loop = ClosedLoop(np.atleast_2d(theta), params, effects, setup, scalar=True)
         self.length = self.loop.ref.length
@@ -443,6 +476,6 @@ def _score(rec, n_samples, completed, lap_time, max_e, max_psi, dt, failure_cost
             tr = {k: rec[k][:m, i].copy() for k in rec}
             tr["t"] = np.arange(m) * dt
             traces.append(tr)
-    cost = np.where(completed, terms[0], failure_cost)
+    cost = model_cost(terms[0], completed, failure_cost)
     return LapResults(cost, completed, terms[1], terms[2], terms[3], lap_time, max_e, max_psi,
                       n_samples, dt, traces)

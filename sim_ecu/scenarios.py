@@ -1,15 +1,22 @@
 """Named plants: the nominal car, the paper's perturbed studies, and the emulated real car.
 
 Each perturbed scenario changes exactly one parameter of the nominal car (Zhao et al., Tab. 1 and
-Sec. IV-B); D stays when m changes. ``test-vehicle`` stands in for the real car of Sec. V: the
-nominal model plus effects the simulation does not model — a steering actuator with lag and a
-lower rate limit, correlated sensor noise on the measured pose (seeded), and a tyre a few percent
-off — so that the best simulated θ is not the best on the "car".
+Sec. IV-B); D stays when m changes. Every simulation scenario models the same steering actuator
+and localisation, :data:`SIM_EFFECTS`: an EPS position loop with a 20 ms lag and seeded,
+correlated pose noise of an RTK-GNSS/INS (5 mm, 0.5 mrad). Without them the simulated optimum is
+the stiffest loop that stays stable — gains at the top of any range, cliff-edged, and useless on a
+car — because nothing else in J penalises gain. A scenario's cost of θ is taken over
+:data:`NOISE_DAYS` noise realisations ("days"), so that it is the cost of a θ that survives the
+noise, not of one realisation. ``test-vehicle`` stands in for the real car of
+Sec. V: the nominal model with what the simulation gets wrong — a slower EPS with a rate limit,
+noisier localisation on another day, and tyres a few percent off — so that the best simulated θ
+is not the best on the "car". The ECU emulator drives every lap on a scenario's day 0, so the
+laps of a session are repeatable.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, replace
 
 from sim_ecu.vehicle import VehicleParams
 
@@ -18,7 +25,8 @@ NOMINAL = VehicleParams()
 
 @dataclass(frozen=True)
 class PlantEffects:
-    """Unmodelled effects of a real car (all off for the simulation scenarios)."""
+    """Steering-actuator and measurement effects on top of the single-track plant (all off by
+    default; the scenarios set :data:`SIM_EFFECTS` or the test vehicle's)."""
 
     actuator_lag: float = 0.0  # s, first-order steering actuator time constant
     actuator_rate: float | None = None  # rad/s, actuator rate limit (None: ideal)
@@ -27,12 +35,25 @@ class PlantEffects:
     noise_tau: float = 0.05  # s, correlation time of the (first-order) measurement noise
     noise_seed: int = 2024
 
+    def on_day(self, day: int) -> PlantEffects:
+        """The same effects with day ``day``'s noise realisation (day 0 is this one)."""
+        return replace(self, noise_seed=self.noise_seed + 1000 * day) if day else self
+
+
+#: Noise days a scenario's cost of θ is taken over (``sim_ecu.lap.simulate_scenario``): enough
+#: that a θ completing by luck on one realisation is not an optimum, few enough for stage 1.
+NOISE_DAYS = 4
+
+#: What every simulation scenario models of the actuator and the sensors (see the module docstring).
+SIM_EFFECTS = PlantEffects(actuator_lag=0.02, pos_noise=0.005, heading_noise=0.0005, noise_tau=0.05,
+                           noise_seed=2024)
+
 
 @dataclass(frozen=True)
 class Scenario:
     name: str
     params: VehicleParams
-    effects: PlantEffects = field(default_factory=PlantEffects)
+    effects: PlantEffects = SIM_EFFECTS
     description: str = ""
 
 
@@ -57,12 +78,12 @@ def _scenarios() -> dict[str, Scenario]:
         )
     d[TEST_VEHICLE] = Scenario(
         TEST_VEHICLE,
-        n.replace(Bf=n.Bf * 0.94, Br=n.Br * 0.96, Df=n.Df * 0.97, Dr=n.Dr * 0.97),
+        n.replace(Bf=n.Bf * 0.97, Br=n.Br * 0.98),
         PlantEffects(
-            actuator_lag=0.06, actuator_rate=0.6, pos_noise=0.02, heading_noise=0.002,
-            noise_tau=0.05, noise_seed=2024,
+            actuator_lag=0.03, actuator_rate=0.7, pos_noise=0.008, heading_noise=0.0008,
+            noise_tau=0.05, noise_seed=2025,
         ),
-        "emulated real car: nominal + actuator lag/rate limit, sensor noise, tyre −3…6 %",
+        "emulated real car: nominal + slower EPS with a rate limit, noisier sensors, tyres 2–3 % softer",
     )
     return d
 

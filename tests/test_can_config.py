@@ -14,7 +14,7 @@ from hil_bridge.can_config import COMMAND_LINE, EMBEDDED, resolve_bus
 from hil_bridge.cli import main
 from sim_ecu.ecu import SimEcu
 
-GOOD = "0.5,0.1,0.5,0.5,0.3,0.05"
+GOOD = "0.3,0.1,0.3,0.7,0.6,0.3"
 CAN_VARS = ("CAN_INTERFACE", "CAN_CHANNEL", "CAN_BITRATE", "CAN_CONFIG")
 
 

@@ -7,12 +7,12 @@ import sys
 import numpy as np
 import pytest
 
+from dbc.theta import SAFE_THETA_NORMALISED
 from hil_bridge.cli import main
-from sim_ecu.lap import simulate_laps
-from sim_ecu.scenarios import get_scenario
+from sim_ecu.lap import simulate_scenario
 from tuner.lf_dataset import LFDataset
 
-MANUAL = "0.49,0.42,0.82,0.73,0.32,0.28"
+MANUAL = ",".join(str(v) for v in SAFE_THETA_NORMALISED)
 
 
 def test_sim_json_has_the_contract_keys_and_matches_the_library(capsys):
@@ -20,8 +20,7 @@ def test_sim_json_has_the_contract_keys_and_matches_the_library(capsys):
     out = json.loads(capsys.readouterr().out)
     for key in ("cost", "completed", "e_y_rms", "e_psi_rms", "ddelta_rms", "lap_time", "max_abs_e_y"):
         assert key in out
-    sc = get_scenario("study1")
-    ref = simulate_laps([[float(v) for v in MANUAL.split(",")]], sc.params)
+    ref = simulate_scenario([[float(v) for v in MANUAL.split(",")]], "study1")
     assert out["cost"] == pytest.approx(float(ref.cost[0]), rel=1e-12)
 
 
@@ -69,7 +68,7 @@ def test_stage1_command_scores_with_its_weights_and_records_them(tmp_path, capsy
     assert main(argv) == 0
     lf = LFDataset.load(out)
     assert len(lf) == 4 and lf.weights == w
-    again = simulate_laps(lf.theta, weights=w)
+    again = simulate_scenario(lf.theta, "nominal", weights=w)
     np.testing.assert_allclose(lf.cost, again.cost, rtol=1e-12)
 
 

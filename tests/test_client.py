@@ -40,9 +40,12 @@ from sim_ecu.faults import NO_FAULTS, FaultInjection
 from sim_ecu.lap import LapSetup, simulate_laps
 from sim_ecu.scenarios import get_scenario
 
-GOOD = [0.5, 0.1, 0.5, 0.5, 0.3, 0.05]  # completes a test-vehicle lap
-FAILING = [0.5] * 6  # weaves: |e_ψ| > 0.12 rad after about 9.3 s (|e_y| < 1 m; > 3 m at 12.5 s)
-DRIFTING = [0.01, 0.3, 0.1, 0.5, 0.3, 0.5]  # no k_p: drifts > 3 m off after ~19 s, |e_ψ| < 0.06 rad
+GOOD = [0.3, 0.1, 0.3, 0.7, 0.6, 0.3]  # completes a test-vehicle lap (|e_ψ| ≤ 0.08 rad)
+FAILING = [0.5] * 6  # weaves: |e_ψ| > 0.12 rad after about 7.5 s (|e_y| < 0.3 m; > 3 m at 15.1 s)
+# stiff, weak heading loop: beyond the heading limit at ~4.3 s, > 3 m at ~5.7 s without it (no θ
+# leaves the 3 m corridor before it points 0.12 rad off: e_y-only failures need the limit raised)
+DRIFTING = [0.91, 0.06, 0.31, 0.03, 0.3, 0.81]
+NO_HEADING_LIMIT = LapSetup(fail_e_psi=100.0)
 
 
 class Sniffer:
@@ -234,10 +237,10 @@ async def test_a_rejected_set_is_not_retried():
 
 
 async def test_envelope_refusal_sends_nothing():
-    narrow = Envelope.from_mapping({"k_p": [0.0, 0.02]})
+    narrow = Envelope.from_mapping({"k_p": [0.08, 0.1]})
     async with connected(sniff=True, envelope=narrow) as (client, _, sniffer):
-        with pytest.raises(EnvelopeError, match="k_p = 0.04"):
-            await client.write_params(GOOD)  # k_p = 0.5 · 0.08
+        with pytest.raises(EnvelopeError, match="k_p = 0.148"):
+            await client.write_params(GOOD)  # k_p = 0.04 + 0.3 · 0.36
         await asyncio.sleep(0.05)
     assert not [m for _, m in sniffer.frames if 0x200 <= m.arbitration_id <= 0x202]
 
@@ -268,13 +271,14 @@ async def test_abort_mid_lap_is_on_the_bus_at_once_and_ends_the_lap():
 
 
 async def test_deviation_beyond_3_m_fails_the_lap(clean_cost):
-    async with connected() as (client, _, _):
+    """ECU and bridge with the heading limit raised: the 3 m limit alone ends the lap."""
+    async with connected(setup=NO_HEADING_LIMIT, fail_e_psi=100.0) as (client, _, _):
         await client.write_params(DRIFTING)
         result = await client.run_lap()
     assert result.status == "failed" and result.reason == "DEVIATION_LIMIT"
     assert result.cost is None and result.max_abs_e_y > 3.0
     assert abs(result.e_y[-1]) > 3.0  # the failing sample itself arrived
-    assert np.all(np.abs(result.e_psi) <= FAIL_E_PSI)
+    assert np.all(np.abs(result.e_y[:-1]) <= FAIL_E_Y)
 
 
 async def test_heading_beyond_the_limit_fails_the_lap_with_the_same_reason(clean_cost):
@@ -380,19 +384,22 @@ async def test_a_stuck_event_loop_stops_the_heartbeat_and_the_ecu_falls_back():
     assert result.status == "error" and "NO_CONFIRMED_SET" in result.reason
 
 
-@pytest.mark.parametrize("theta, limit", [(DRIFTING, "e_y"), (FAILING, "e_psi")],
+@pytest.mark.parametrize("theta, limit, bridge_e_psi", [(DRIFTING, "e_y", 100.0),
+                                                        (FAILING, "e_psi", FAIL_E_PSI)],
                          ids=["e_y beyond 3 m", "e_psi beyond 0.12 rad"])
-async def test_the_bridge_fails_and_aborts_a_lap_beyond_a_limit_the_ecu_does_not_report(theta, limit):
+async def test_the_bridge_fails_and_aborts_a_lap_beyond_a_limit_the_ecu_does_not_report(
+        theta, limit, bridge_e_psi):
     """An ECU whose own deviation limits are off (here: the SimEcu's set to 100 m / 100 rad, as
     on a car whose firmware predates the heading limit) keeps driving; the bridge sees the
     first sample beyond a limit in the telemetry, fails the lap and aborts it itself.
 
-    Paced at 10x real time: after the failing sample (k ~ 930 or 1930) the lap would go on for
+    Paced at 10x real time: after the failing sample (k ≈ 550 or 750) the lap would go on for
     thousands of samples, seconds of wall time, far beyond the bridge's FAILURE_GRACE_S, so
     only the bridge's ABORT can end it (at time scale 0 a fast machine could finish the lap
     before the grace runs out, and the test would no longer be about the bridge's abort)."""
     setup = LapSetup(fail_e_y=100.0, fail_e_psi=100.0)
-    async with connected(time_scale=10.0, sniff=True, setup=setup) as (client, car, sniffer):
+    async with connected(time_scale=10.0, sniff=True, setup=setup,
+                         fail_e_psi=bridge_e_psi) as (client, car, sniffer):
         await client.write_params(theta)
         result = await client.run_lap()
         await asyncio.sleep(0.05)
@@ -400,8 +407,8 @@ async def test_the_bridge_fails_and_aborts_a_lap_beyond_a_limit_the_ecu_does_not
     assert f"|{limit}| = " in result.reason and "lap aborted" in result.reason, result.reason
     assert result.cost is None and result.e_y_rms is None  # no J for the model
     beyond = [i for i in range(result.n_samples)
-              if limit_crossed(result.e_y[i], result.e_psi[i]) is not None]
-    assert limit_crossed(result.e_y[beyond[0]], result.e_psi[beyond[0]]) == limit
+              if limit_crossed(result.e_y[i], result.e_psi[i], fail_e_psi=bridge_e_psi) is not None]
+    assert limit_crossed(result.e_y[beyond[0]], result.e_psi[beyond[0]], fail_e_psi=bridge_e_psi) == limit
     k_fail = int(result.k[beyond[0]])
     assert f"at k = {k_fail};" in result.reason
     # the ECU really did not stop at the limit: it streamed samples beyond the failing one
@@ -410,7 +417,7 @@ async def test_the_bridge_fails_and_aborts_a_lap_beyond_a_limit_the_ecu_does_not
     codec = Codec()
     seen = [(m, d) for _, m in sniffer.frames if (d := codec.decode(m)) is not None]
     failing_at = next(i for i, (_, (name, sig)) in enumerate(seen) if name == "TELEM_TRACKING"
-                      and limit_crossed(sig["e_y"], sig["e_psi"]) is not None)
+                      and limit_crossed(sig["e_y"], sig["e_psi"], fail_e_psi=bridge_e_psi) is not None)
     aborts = [(i, sig) for i, (_, (name, sig)) in enumerate(seen)
               if name == "LAP_CMD" and sig["command"] == LapCommand.ABORT]
     assert [sig["reason"] for _, sig in aborts] == [int(AbortReason.TOOL_SAFETY)]

@@ -97,7 +97,7 @@ async def test_setup_form_creates_the_session_file_and_moves_to_stage1(tmp_path:
         assert not path.exists()  # nothing is written before the operator creates the session
         assert screen.query_one("#scenario", Input).value == "nominal"  # stage 1: the model
         await type_into(pilot, screen, "scenario", "study2")
-        await type_into(pilot, screen, "envelope", "k_p=0:0.05,t_d=0.01:0.2")
+        await type_into(pilot, screen, "envelope", "k_p=0.1:0.25,t_d=0.15:0.25")
         await type_into(pilot, screen, "weights", "2, 4,0.05")
         await type_into(pilot, screen, "failure_cost", "0.8")
         await type_into(pilot, screen, "manual_theta", "0.5,0.4,0.8,0.7,0.3,0.25")
@@ -117,7 +117,7 @@ async def test_setup_form_creates_the_session_file_and_moves_to_stage1(tmp_path:
     assert cfg.failure_cost == 0.8
     assert cfg.manual_theta == (0.5, 0.4, 0.8, 0.7, 0.3, 0.25)
     assert cfg.envelope is not None
-    assert cfg.envelope["k_p"] == [0.0, 0.05] and cfg.envelope["t_d"] == [0.01, 0.2]
+    assert cfg.envelope["k_p"] == [0.1, 0.25] and cfg.envelope["t_d"] == [0.15, 0.25]
     assert cfg.failure_handling == "fixed"
 
 
@@ -163,7 +163,7 @@ async def test_invalid_setup_input_shows_an_error_and_creates_nothing(
         tmp_path: Path, wid: str, value: str, message: str) -> None:
     path = tmp_path / "new.db"
     app = ConsoleApp(path)
-    custom = {"envelope": "k_p=0:0.05", "weights": "2,4,0.05", "failure_cost": "0.8"}
+    custom = {"envelope": "k_p=0.1:0.25", "weights": "2,4,0.05", "failure_cost": "0.8"}
     custom.pop(wid, None)
     async with app.run_test(size=SIZE) as pilot:
         screen = await on_setup_screen(pilot, app)
@@ -182,14 +182,14 @@ async def test_invalid_setup_input_shows_an_error_and_creates_nothing(
 
         # corrected, the same form creates the session
         good = {"weights": "2,4,0.05", "failure_cost": "0.8", "manual_theta": "0.5," * 5 + "0.5",
-                "envelope": "k_p=0:0.05", "scenario": "nominal", "p_min": "0.9"}
+                "envelope": "k_p=0.1:0.25", "scenario": "nominal", "p_min": "0.9"}
         await type_into(pilot, screen, wid, good[wid])
         await pilot.click("#create")
         await on_stage1_screen(pilot, app)
     with Session.open(path, readonly=True) as s:
         cfg = s.config
     assert cfg.weights == (2.0, 4.0, 0.05) and cfg.failure_cost == 0.8
-    assert cfg.envelope is not None and cfg.envelope["k_p"] == [0.0, 0.05]
+    assert cfg.envelope is not None and cfg.envelope["k_p"] == [0.1, 0.25]
 
 
 async def test_setup_refuses_a_path_in_a_missing_directory(tmp_path: Path) -> None:

@@ -7,7 +7,7 @@ import pytest
 
 from dbc import quantise
 from dbc.a2l import load_a2l
-from dbc.theta import THETA_TABLE, to_physical
+from dbc.theta import SAFE_THETA_NORMALISED, THETA_TABLE, to_physical
 from hil_bridge.cli import main
 from hil_bridge.dcm import DcmError, dcm_text, read_dcm, theta_from_dcm, write_dcm
 from tests.test_session_cli import session_file  # noqa: F401 - the fixture
@@ -15,7 +15,7 @@ from tuner.session import Session
 
 
 def test_round_trip_exact(tmp_path):
-    theta = quantise(to_physical(np.array([0.49, 0.42, 0.82, 0.73, 0.32, 0.28])).tolist())
+    theta = quantise(to_physical(np.array(SAFE_THETA_NORMALISED)).tolist())
     path = write_dcm(tmp_path / "x.dcm", theta, comments=["a test"])
     values = read_dcm(path)
     assert theta_from_dcm(values) == theta  # bit for bit

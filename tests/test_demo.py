@@ -4,6 +4,7 @@ import json
 
 import pytest
 
+from dbc.theta import SAFE_THETA_NORMALISED
 from hil_bridge.cli import main
 from tuner.session import Session
 
@@ -17,7 +18,7 @@ def test_demo_writes_its_report_and_resumes(tmp_path, capsys):
     for f in ("summary.json", "fig8_sim_vs_true.png", "fig9_cost_per_query.png", "tab3.md", "session.db"):
         assert (out / f).exists(), f
     assert summary["laps"] == 2  # two proposals driven to an outcome, whatever was lost
-    assert summary["baseline_manual"]["theta"] == [0.49, 0.42, 0.82, 0.73, 0.32, 0.28]
+    assert summary["baseline_manual"]["theta"] == list(SAFE_THETA_NORMALISED)
     with Session.open(out / "session.db", readonly=True) as s:
         trials = s.trials()
         kinds = [t.kind for t in trials]

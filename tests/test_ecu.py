@@ -36,7 +36,7 @@ from dbc import (
 )
 from dbc.lap_contract import FAIL_E_PSI, FAIL_E_Y
 from dbc.param_set import ASSEMBLY_TIMEOUT_S
-from dbc.theta import SAFE_THETA_NORMALISED, THETA_NAMES, to_normalised, to_physical
+from dbc.theta import SAFE_THETA_NORMALISED, THETA_NAMES, THETA_TABLE, to_normalised, to_physical
 from sim_ecu.ecu import SAFE_THETA, SimEcu
 from sim_ecu.faults import FaultInjection, SampleSelection
 from sim_ecu.lap import LapSetup, simulate_laps, simulate_scenario
@@ -45,7 +45,7 @@ from tuner.objective import lap_cost
 
 REPO = Path(__file__).resolve().parents[1]
 TELEMETRY = ("TELEM_TRACKING", "TELEM_STEER", "TELEM_PROGRESS")
-GOOD_THETA = (0.49, 0.42, 0.82, 0.73, 0.32, 0.28)  # normalised; completes the lap
+GOOD_THETA = SAFE_THETA_NORMALISED  # normalised; completes the lap in every scenario
 # weaves: |e_ψ| > 0.12 rad after ~6.5 s, |e_y| < 0.5 m; it would leave the path (|e_y| > 3 m)
 # after ~8 s if the heading limit did not stop it
 UNSTABLE_THETA = (1.0, 1.0, 0.0, 0.0, 0.0, 1.0)
@@ -293,7 +293,7 @@ def test_set_outside_the_controller_table_is_rejected_and_not_applied(rig):
     ecu, tool = rig()
     assert tool.write_set(physical(GOOD_THETA), 3)["status"] == AckStatus.ACCEPTED
     theta = physical(GOOD_THETA)
-    theta[0] = 0.1  # k_p: inside the DBC's [0, 4] but above THETA_TABLE's 0.08
+    theta[0] = THETA_TABLE[0].high + 0.1  # k_p: inside the DBC's [0, 4] but above THETA_TABLE
     ack = tool.write_set(theta, 4)
     assert ack["status"] == AckStatus.REJECTED and ack["reason"] == NackReason.OUT_OF_RANGE
     assert ecu.active_set_id == 3

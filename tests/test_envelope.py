@@ -17,15 +17,15 @@ def test_default_is_the_controller_table_and_admits_its_corners():
 
 
 def test_outside_names_parameter_value_and_bound():
-    env = Envelope.from_mapping({"k_p": [0.0, 0.05]})
+    env = Envelope.from_mapping({"k_p": [0.1, 0.25]})
     theta = to_physical(np.full(6, 0.5))
-    env.check(theta)  # k_p = 0.04
-    theta[0] = 0.06
-    with pytest.raises(EnvelopeError, match=r"k_p = 0\.06 is above the maximum 0\.05"):
+    env.check(theta)  # k_p = 0.22
+    theta[0] = 0.3
+    with pytest.raises(EnvelopeError, match=r"k_p = 0\.3 is above the maximum 0\.25"):
         env.check(theta)
-    theta[0] = 0.01
-    theta[4] = 0.001
-    with pytest.raises(EnvelopeError, match=r"t_d = 0\.001 is below the minimum 0\.005"):
+    theta[0] = 0.2
+    theta[4] = 0.01
+    with pytest.raises(EnvelopeError, match=r"t_d = 0\.01 is below the minimum 0\.1"):
         env.check(theta)
 
 
@@ -39,15 +39,15 @@ def test_non_finite_and_wrong_length_are_refused():
 @pytest.mark.parametrize(
     "text, expected",
     [
-        ('{"k_p": [0, 0.05], "t_d": [0.01, 0.2]}', {"k_p": [0, 0.05], "t_d": [0.01, 0.2]}),
-        ("k_p=0:0.05, t_d=0.01:0.2", {"k_p": [0, 0.05], "t_d": [0.01, 0.2]}),
+        ('{"k_p": [0.1, 0.25], "t_d": [0.15, 0.2]}', {"k_p": [0.1, 0.25], "t_d": [0.15, 0.2]}),
+        ("k_p=0.1:0.25, t_d=0.15:0.2", {"k_p": [0.1, 0.25], "t_d": [0.15, 0.2]}),
     ],
 )
 def test_parse_json_and_cli_forms(text, expected):
     env = Envelope.parse(text)
     for name, bound in expected.items():
         assert env.bound(name) == tuple(bound)
-    assert env.bound("k_i") == (0.0, 0.04)  # untouched names keep the table's range
+    assert env.bound("k_i") == (THETA_TABLE[1].low, THETA_TABLE[1].high)  # untouched: the table's
 
 
 @pytest.mark.parametrize(

@@ -37,7 +37,7 @@ def test_waiting_for_the_ecu_in_vain_is_a_timeout():
 def test_a_bus_that_cannot_open_is_one_line_from_the_cli(capsys):
     from hil_bridge.cli import main
 
-    code = main(["lap", "--theta", "0.5,0.1,0.5,0.5,0.3,0.05", "--interface", "nosuchiface",
+    code = main(["lap", "--theta", "0.3,0.1,0.3,0.7,0.6,0.3", "--interface", "nosuchiface",
                  "--channel", "x"])
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err

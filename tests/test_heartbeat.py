@@ -129,7 +129,7 @@ async def test_on_a_virtual_bus_the_heartbeat_is_a_thread_with_one_counter_seque
         await client.start()
         try:
             assert client.health.heartbeat == "thread"
-            await client.write_params([0.5, 0.1, 0.5, 0.5, 0.3, 0.05])
+            await client.write_params([0.3, 0.1, 0.3, 0.7, 0.6, 0.3])
             await asyncio.sleep(2.0)
         finally:
             await client.close()

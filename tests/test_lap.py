@@ -6,13 +6,13 @@ import numpy as np
 import pytest
 
 from dbc.lap_contract import FAIL_E_PSI, FAIL_E_Y, limit_usage
-from dbc.theta import THETA_TABLE, to_normalised, to_physical, validate_theta
+from dbc.theta import SAFE_THETA_NORMALISED, THETA_TABLE, to_normalised, to_physical, validate_theta
 from sim_ecu.lap import LapSetup, SingleLap, simulate_laps
 from sim_ecu.scenarios import NOMINAL, SCENARIOS, get_scenario, vehicle_params
 from tuner.feasibility import feasibility_target
-from tuner.objective import SIM_FAILURE_COST, lap_cost
+from tuner.objective import COMPLETED_COST_CAP, SIM_FAILURE_COST, lap_cost
 
-MANUAL = [0.49, 0.42, 0.82, 0.73, 0.32, 0.28]  # the paper's manually tuned θ
+MANUAL = list(SAFE_THETA_NORMALISED)  # the ECU's safe set: a conservative manual tuning
 
 
 def test_a_good_theta_completes_the_lap():
@@ -123,8 +123,16 @@ def test_cost_recomputed_from_traces_equals_the_reported_cost():
 def test_weights_change_the_cost_as_defined():
     a = simulate_laps([MANUAL], weights=(1.0, 0.0, 0.0))
     assert a.cost[0] == pytest.approx(a.e_y_rms[0])
-    b = simulate_laps([MANUAL], weights=(0.0, 0.0, 1.0))
+    # RMS δ̈ ≈ 1.8 rad/s²: more than the default failure cost, so a failure must cost more
+    b = simulate_laps([MANUAL], weights=(0.0, 0.0, 1.0), failure_cost=10.0)
     assert b.cost[0] == pytest.approx(b.ddelta_rms[0])
+
+
+def test_a_completed_lap_never_costs_as_much_as_a_failure():
+    """Monotone failure: J of a completed lap is capped below the failure cost (model_cost)."""
+    b = simulate_laps([MANUAL], weights=(0.0, 0.0, 1.0))  # J = RMS δ̈ ≈ 1.8
+    assert b.completed[0] and b.ddelta_rms[0] > SIM_FAILURE_COST
+    assert b.cost[0] == pytest.approx(COMPLETED_COST_CAP * SIM_FAILURE_COST)
 
 
 def test_scenarios_change_exactly_their_parameter():

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import uuid
 
 import can
@@ -17,8 +18,16 @@ from sim_ecu.ecu import SimEcu
 from sim_ecu.lap import simulate_laps
 from sim_ecu.scenarios import get_scenario
 
-GOOD = "0.5,0.1,0.5,0.5,0.3,0.05"
-FAILING = "0.5,0.5,0.5,0.5,0.5,0.5"  # weaves: |e_ψ| > 0.12 rad after ~9.3 s
+GOOD = "0.3,0.1,0.3,0.7,0.6,0.3"
+FAILING = "0.5,0.5,0.5,0.5,0.5,0.5"  # weaves: |e_ψ| > 0.12 rad after ~7.5 s
+
+
+def simulated_cost(theta: str, scenario: str = "test-vehicle") -> float:
+    """J of ``theta`` as the ECU applies it (quantised to the DBC) in the simulation."""
+    applied = quantise(to_physical(np.array([float(v) for v in theta.split(",")])).tolist())
+    sc = get_scenario(scenario)
+    return float(simulate_laps(np.clip(to_normalised(np.array([applied])), 0, 1), sc.params,
+                               effects=sc.effects).cost[0])
 
 
 def run_json(capsys, *argv: str) -> tuple[int, dict]:
@@ -34,11 +43,7 @@ def test_completed_lap_json_matches_the_simulation_and_logs(capsys, tmp_path):
                 "max_abs_e_y", "status", "stats"):
         assert key in row
     assert row["status"] == "completed" and row["completed"] is True
-    applied = quantise(to_physical(np.array([float(v) for v in GOOD.split(",")])).tolist())
-    sc = get_scenario("test-vehicle")
-    ref = simulate_laps(np.clip(to_normalised(np.array([applied])), 0, 1), sc.params,
-                        effects=sc.effects)
-    assert row["cost"] == pytest.approx(float(ref.cost[0]), rel=1e-3)
+    assert row["cost"] == pytest.approx(simulated_cost(GOOD), rel=1e-3)
     assert row["stats"]["lost_samples"] == 0
     ends = [e for e in McapLogReader(log).events() if e.kind is EventKind.LAP_END]
     assert len(ends) == 1 and ends[0].data["cost"] == row["cost"]
@@ -54,7 +59,8 @@ def test_failed_lap_exits_1_with_the_failure_cost(capsys):
 def test_human_output(capsys):
     assert main(["lap", "--theta", GOOD]) == 0
     out = capsys.readouterr().out
-    assert out.startswith("completed  J = 0.49")
+    head = re.match(r"completed  J = (\d\.\d{5})  lap time ", out)
+    assert head and float(head[1]) == pytest.approx(simulated_cost(GOOD), rel=1e-3), out
     assert "0 samples lost" in out
 
 
@@ -74,7 +80,7 @@ def test_an_ecu_on_a_named_bus(capsys):
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["--theta", GOOD, "--envelope", "k_p=0:0.01"], "k_p = 0.04 is above the maximum 0.01"),
+        (["--theta", GOOD, "--envelope", "k_p=0.08:0.1"], "k_p = 0.148 is above the maximum 0.1"),
         (["--theta", GOOD, "--envelope", "k_q=0:0.01"], "--envelope: unknown parameter"),
         (["--theta", "0.5,0.5"], "--theta"),
         (["--theta", GOOD, "--scenario", "mars"], "unknown scenario"),

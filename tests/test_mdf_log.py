@@ -14,7 +14,7 @@ from hil_bridge.cli import main
 from hil_bridge.mdf_log import MdfLogWriter, log_format, open_log
 from hil_bridge.replay import replay_file
 
-GOOD = "0.5,0.1,0.5,0.5,0.3,0.05"
+GOOD = "0.3,0.1,0.3,0.7,0.6,0.3"
 TELEMETRY = ("TELEM_TRACKING", "TELEM_STEER", "TELEM_PROGRESS")
 
 

@@ -17,8 +17,8 @@ from sim_ecu.lap import SingleLap, simulate_laps
 from sim_ecu.scenarios import get_scenario
 from tuner.objective import cost_terms
 
-THETA = np.array([0.5, 0.1, 0.5, 0.5, 0.3, 0.05])  # completes the test-vehicle lap
-WEAVING = np.array([0.5] * 6)  # test vehicle: |e_ψ| > 0.12 rad after ~9 s, |e_y| still < 1 m
+THETA = np.array([0.3, 0.1, 0.3, 0.7, 0.6, 0.3])  # completes the test-vehicle lap
+WEAVING = np.array([0.5] * 6)  # test vehicle: |e_ψ| > 0.12 rad after ~7.5 s, |e_y| still < 1 m
 
 
 @pytest.fixture(scope="module")

@@ -24,8 +24,8 @@ from tuner.lf_dataset import LFDataset
 from tuner.objective import cost_terms
 from tuner.session import Session, SessionConfig
 
-GOOD = [0.5, 0.1, 0.5, 0.5, 0.3, 0.05]  # completes a test-vehicle lap
-FAILING = [0.5] * 6  # weaves: beyond the heading limit (|e_ψ| > 0.12 rad) after ~9.3 s
+GOOD = [0.3, 0.1, 0.3, 0.7, 0.6, 0.3]  # completes a test-vehicle lap
+FAILING = [0.5] * 6  # weaves: beyond the heading limit (|e_ψ| > 0.12 rad) after ~7.5 s
 
 
 async def _drive(theta, log: McapLogWriter, time_scale: float = 0.0, setup: LapSetup = LapSetup()):

@@ -629,7 +629,7 @@ def test_failure_aware_request_carries_peaks_p_min_and_the_envelope_box(tmp_path
     lf = make_lf()
     lf.terms["max_abs_e_y"] = np.linspace(0.3, 1.2, len(lf.cost))
     lf.terms["max_abs_e_y"][-1] = 3.05  # the failed run, stopped at the limit
-    envelope = {"k_p": [0.0, 0.04], "t_d": [0.01, 0.2]}
+    envelope = {"k_p": [0.1, 0.2], "t_d": [0.15, 0.25]}
     s = Session.create(tmp_path / "fa.db", SessionConfig(envelope=envelope, p_min=0.9),
                        proposer=proposer)
     s.set_lf_data(lf)
@@ -645,7 +645,7 @@ def test_failure_aware_request_carries_peaks_p_min_and_the_envelope_box(tmp_path
     lo, hi = call["bounds"]
     phys_lo = [t.low for t in THETA_TABLE]
     phys_hi = [t.high for t in THETA_TABLE]
-    phys_lo[0], phys_hi[0], phys_lo[4], phys_hi[4] = 0.0, 0.04, 0.01, 0.2
+    phys_lo[0], phys_hi[0], phys_lo[4], phys_hi[4] = 0.1, 0.2, 0.15, 0.25
     np.testing.assert_allclose(lo, to_normalised(np.array(phys_lo)))
     np.testing.assert_allclose(hi, to_normalised(np.array(phys_hi)))
     assert s.trial(1).max_abs_e_y == pytest.approx(0.6)

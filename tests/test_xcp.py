@@ -31,7 +31,7 @@ from hil_bridge.simulated_car import embedded_car
 from hil_bridge.xcp_writer import XcpParamWriter, XcpWriteError
 from sim_ecu.xcp_slave import XcpSlave
 
-GOOD = (0.5, 0.1, 0.5, 0.5, 0.3, 0.05)
+GOOD = (0.3, 0.1, 0.3, 0.7, 0.6, 0.3)
 
 
 # -- the A2L ------------------------------------------------------------------------------------
@@ -231,7 +231,7 @@ def test_xcp_and_dbc_writes_drive_the_same_lap():
 
 def test_envelope_and_ecu_refusals_on_the_xcp_path():
     with embedded_car("nominal", 0.0, heartbeat_timeout=1.0) as car:
-        env = Envelope.parse("k_p=0:0.01")
+        env = Envelope.parse("k_p=0.08:0.1")
         with SyncEcuClient(car.bus, envelope=env, writer=XcpParamWriter()) as client:
             with pytest.raises(EnvelopeError):
                 client.write_params(GOOD)

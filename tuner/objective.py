@@ -19,6 +19,27 @@ DEFAULT_WEIGHTS: tuple[float, float, float] = (1.0, 3.0, 0.03)
 #: default). Conservatively above the J of any completed lap.
 SIM_FAILURE_COST = 0.5
 CAR_FAILURE_COST = 1.0
+#: A completed lap stands for at most this share of the failure cost (:func:`model_cost`).
+COMPLETED_COST_CAP = 0.98
+
+
+def model_cost(j, completed, failure_cost: float):
+    """The cost a lap stands for in the optimiser's data (floats or arrays): J if it completed,
+    capped at ``COMPLETED_COST_CAP`` × the failure cost, and the failure cost if it failed.
+
+    The cap keeps failure semantics monotone — a completed lap never counts as much as a failed
+    one, or the model learns that leaving the track beats staying on it badly. Physics does this
+    almost everywhere in the θ box (an oscillating loop fails on a deviation limit first; the
+    derivative filter's lower bound keeps steering chatter below it), but one corner remains: a
+    sluggish, heading-dominated loop (k_p at its floor, no integral action, k_ψ at its top)
+    completes the simulated lap 0.4–0.6 m RMS off the path, J ≈ 0.5–0.7. Such a lap would survive
+    on a real car, so no failure criterion is honest for it; the cap is why it does not count as
+    worse than a failure. On the car (failure cost 1.0) it never binds in practice.
+    """
+    capped = np.minimum(j, COMPLETED_COST_CAP * failure_cost)
+    if np.ndim(capped) == 0:
+        return float(capped) if completed else float(failure_cost)
+    return np.where(completed, capped, failure_cost)
 
 
 @dataclass(frozen=True)

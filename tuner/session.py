@@ -47,7 +47,7 @@ import numpy as np
 from dbc.envelope import Envelope
 from tuner import store
 from tuner.feasibility import feasibility_target
-from tuner.objective import DEFAULT_WEIGHTS, check_weights, weighted_cost
+from tuner.objective import DEFAULT_WEIGHTS, check_weights, model_cost, weighted_cost
 from tuner.proposal import Proposal, ProposalRequest
 from tuner.session_records import (
     MANUAL_THETA,
@@ -601,11 +601,11 @@ class Session:
                         f"J={cost_v:.6g} does not match the session weights {self.config.weights} "
                         f"applied to the terms (gives {expected:.6g}); was J computed with other weights?"
                     )
-            model_cost: float | None = cost_v
+            model_cost_v: float | None = model_cost(cost_v, True, self.config.failure_cost)
         elif outcome == "failed":
-            model_cost = self.config.failure_cost
+            model_cost_v = model_cost(math.nan, False, self.config.failure_cost)
         else:
-            model_cost = None
+            model_cost_v = None
         if outcome == "abandoned" and not (note and note.strip()):
             raise SessionError("abandoning a trial needs a note saying why")
         with store.transaction(conn):
@@ -624,7 +624,7 @@ class Session:
                 (
                     outcome,
                     cost_v,
-                    model_cost,
+                    model_cost_v,
                     *(term_v or (None, None, None)),
                     lap_v,
                     peak_v,

@@ -145,7 +145,7 @@ class Trial:
     """One stage-2 trial as stored. ``theta`` is normalised to [0, 1]^6.
 
     ``cost`` is J as measured (may be present for failed or invalid laps, for reference);
-    ``model_cost`` is what the model is given (J, or the failure cost), None if not model data.
+    ``model_cost`` is what the model is given (J capped by :func:`tuner.objective.model_cost`, or the failure cost), None if not model data.
     """
 
     number: int

@@ -629,7 +629,7 @@ class ConsoleApp(App):
         best = self.session.best()
         panel.show(self.trial)
         table.show(trials, None if best is None else best.number)
-        plot.show(trials, self.session.config.failure_cost)
+        plot.show(trials)
         lf = self.session.lf_summary()
         best_text = Text.assemble(
             ("best so far  ", "bold"),

@@ -266,19 +266,10 @@ class HistoryTable(DataTable):
             self.move_cursor(row=len(trials) - 1)
 
 
-def model_cost_of(t: Trial, failure_cost: float) -> float | None:
-    """The cost a trial stands for in the cost-per-query plot (J, or the failure cost)."""
-    if t.status == "completed":
-        return t.cost
-    if t.status == "failed":
-        return failure_cost
-    return None
-
-
 class CostPlot(PlotextPlot):
     """Cost per real-car query with the manual and best-from-simulation lines (paper, Fig. 9)."""
 
-    def show(self, trials: Sequence[Trial], failure_cost: float) -> None:
+    def show(self, trials: Sequence[Trial]) -> None:
         plt = self.plt
         plt.clear_data()
         plt.clear_figure()
@@ -287,7 +278,7 @@ class CostPlot(PlotextPlot):
         queries = [t for t in trials if t.kind == "proposal"]
         xs, ys, best, best_y = [], [], [], math.inf
         for i, t in enumerate(queries, start=1):
-            y = model_cost_of(t, failure_cost)
+            y = t.model_cost
             if y is None:
                 continue
             xs.append(i)

@@ -63,7 +63,7 @@ if TYPE_CHECKING:
     from conftest import CanUtils, ChildProcess
 
 SCENARIO = "test-vehicle"
-THETA = (0.5, 0.1, 0.5, 0.5, 0.3, 0.05)  # completes a test-vehicle lap (36 s, 3599 samples)
+THETA = (0.3, 0.1, 0.3, 0.7, 0.6, 0.3)  # completes a test-vehicle lap (34.8 s, 3480 samples)
 THETA_ARG = ",".join(f"{v:g}" for v in THETA)
 # Lap pace: 2x real time (a 36 s lap in 18 s of wall time at best). The guest's ECU manages ~4x
 # on an idle host, but with the host loaded by other jobs it ran at ~1x even when asked for 4x;

@@ -1,0 +1,38 @@
+"""The committed optima and LF sets are those of today's simulator and θ table, not stale."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sim_ecu.lap import simulate_scenario
+from sim_ecu.scenarios import SCENARIO_NAMES
+from tuner.lf_dataset import LFDataset
+
+RESULTS = Path(__file__).resolve().parents[1] / "bench" / "results"
+OPTIMA = json.loads((RESULTS / "optima.json").read_text())
+
+
+@pytest.mark.parametrize("name", SCENARIO_NAMES)
+def test_each_optimum_re_simulates_to_its_j_star(name):
+    r = OPTIMA[name]
+    again = simulate_scenario([r["theta"]], name)
+    assert again.completed[0]
+    assert again.cost[0] == pytest.approx(r["cost"], rel=1e-9)
+
+
+def test_no_gain_optimum_sits_at_the_top_of_its_range():
+    """θ*1 … θ*4 (k_p, k_i, k_d, k_ψ) ≤ 0.95 in every scenario: the box does not cap the gains."""
+    tops = {name: max(OPTIMA[name]["theta"][:4]) for name in SCENARIO_NAMES}
+    assert all(v <= 0.95 for v in tops.values()), tops
+
+
+@pytest.mark.parametrize("path", sorted((RESULTS / "lf").glob("*.json")), ids=lambda p: p.stem)
+def test_lf_sets_re_simulate_to_their_costs(path):
+    lf = LFDataset.load(path)
+    pick = np.random.default_rng(0).choice(len(lf), 3, replace=False)
+    again = simulate_scenario(lf.theta[pick], lf.scenario, weights=lf.weights)
+    np.testing.assert_allclose(lf.cost[pick], again.cost, rtol=1e-9)
