@@ -300,7 +300,7 @@ def simulate_scenario(theta, scenario: str, *, days: int = NOISE_DAYS,
     mean = {k: np.mean([getattr(r, k) for r in laps], axis=0)
             for k in ("e_y_rms", "e_psi_rms", "ddelta_rms", "lap_time")}
     return LapResults(
-        cost=np.where(completed, np.mean([r.cost for r in laps], axis=0), failure_cost),
+        cost=model_cost(np.mean([r.cost for r in laps], axis=0), completed, failure_cost),
         completed=completed,
         **mean,
         max_abs_e_y=np.max([r.max_abs_e_y for r in laps], axis=0),

@@ -68,29 +68,15 @@ def dense_optimum(
         progress(f"{name}: Sobol best J={sobol_best:.5f}, differential evolution J={de.fun:.5f}")
     cand = np.vstack([de.population, theta[order[:de_pop]]])
     cand_f = np.concatenate([de.population_energies, costs[order[:de_pop]]])
-    starts: list[np.ndarray] = []
+    starts: list[tuple[np.ndarray, float]] = []
     for i in np.argsort(cand_f):  # best few, at least 0.1 apart so refinements explore different basins
-        if all(np.linalg.norm(cand[i] - s) > 0.1 for s in starts):
-            starts.append(cand[i])
+        if all(np.linalg.norm(cand[i] - x) > 0.1 for x, _ in starts):
+            starts.append((cand[i], float(cand_f[i])))
         if len(starts) == n_refine:
             break
-    best_x, best_f = cand[int(np.argmin(cand_f))], float(np.min(cand_f))
-    for x0 in starts:
-        f0 = float(f(x0[None, :])[0])
-        x, fx = local_search(f, x0, f0, rng)
-        if fx < best_f:
-            best_x, best_f = x, fx
-        if progress:
-            progress(f"{name}: local search from J={f0:.5f} to {fx:.5f}")
-    best_x, best_f = polish(f, best_x, best_f, maxfev, progress=progress, name=name)
-    best_x = np.round(best_x, 6)  # the θ* written to the file, so its J* re-simulates exactly
-    r = simulate_scenario(best_x[None, :], name, failure_cost=failure_cost)
+    best_x, _ = _refine_from(f, *starts[0], starts, rng, maxfev, progress, name)
     return {
-        "theta": [round(float(v), 6) for v in best_x],
-        "cost": float(r.cost[0]),
-        "e_y_rms": float(r.e_y_rms[0]),
-        "e_psi_rms": float(r.e_psi_rms[0]),
-        "ddelta_rms": float(r.ddelta_rms[0]),
+        **optimum_entry(name, best_x, failure_cost),
         "sobol_best_cost": sobol_best,
         "de_best_cost": float(de.fun),
         "completed_share": float(np.mean(costs < failure_cost)),
@@ -117,27 +103,41 @@ def refine_optimum(name: str, entry: dict, starts: list[np.ndarray], *, seed: in
     """
     f = _objective(name, failure_cost)
     t0 = time.perf_counter()
-    rng = np.random.default_rng(seed)
-    best_x = np.array(entry["theta"], dtype=float)
-    best_f = float(f(best_x[None, :])[0])
-    for x0 in starts:
-        x0 = np.clip(np.asarray(x0, dtype=float), 0.0, 1.0)
-        f0 = float(f(x0[None, :])[0])
+    known = [(np.clip(np.asarray(x0, dtype=float), 0.0, 1.0), None) for x0 in starts]
+    best_x, best_f = _refine_from(f, np.array(entry["theta"], dtype=float), entry["cost"], known,
+                                  np.random.default_rng(seed), maxfev, progress, name)
+    if best_f >= entry["cost"]:
+        return {**entry, "refined_from_starts": len(starts)}
+    return {**entry, **optimum_entry(name, best_x, failure_cost),
+            "search_cost": entry.get("search_cost", entry["cost"]),
+            "refined_from_starts": len(starts),
+            "refine_seconds": round(time.perf_counter() - t0, 1)}
+
+
+def _refine_from(f: Callable[[np.ndarray], np.ndarray], best_x: np.ndarray, best_f: float,
+                 starts: list[tuple[np.ndarray, float | None]], rng: np.random.Generator,
+                 maxfev: int, progress: Callable[[str], None] | None,
+                 name: str) -> tuple[np.ndarray, float]:
+    """The incumbent improved by a local search from each start (its J, if not known yet, is
+    evaluated) and then Nelder–Mead restarts from the best."""
+    for x0, f0 in starts:
+        f0 = float(f(x0[None, :])[0]) if f0 is None else f0
         x, fx = local_search(f, x0, f0, rng)
         if progress:
             progress(f"{name}: local search from J={f0:.5f} to {fx:.5f}")
         if fx < best_f:
             best_x, best_f = x, fx
-    best_x, best_f = polish(f, best_x, best_f, maxfev, progress=progress, name=name)
-    if best_f >= entry["cost"]:
-        return {**entry, "refined_from_starts": len(starts)}
-    best_x = np.round(best_x, 6)  # the θ* written to the file, so its J* re-simulates exactly
-    r = simulate_scenario(best_x[None, :], name, failure_cost=failure_cost)
-    return {**entry, "theta": [round(float(v), 6) for v in best_x], "cost": float(r.cost[0]),
+    return polish(f, best_x, best_f, maxfev, progress=progress, name=name)
+
+
+def optimum_entry(name: str, theta: np.ndarray, failure_cost: float = SIM_FAILURE_COST) -> dict:
+    """θ* rounded as the file keeps it, with J* and its terms evaluated at that rounded θ (so the
+    committed J* re-simulates exactly)."""
+    theta = np.round(np.asarray(theta, dtype=float), 6)
+    r = simulate_scenario(theta[None, :], name, failure_cost=failure_cost)
+    return {"theta": [float(v) for v in theta], "cost": float(r.cost[0]),
             "e_y_rms": float(r.e_y_rms[0]), "e_psi_rms": float(r.e_psi_rms[0]),
-            "ddelta_rms": float(r.ddelta_rms[0]), "search_cost": entry.get("search_cost", entry["cost"]),
-            "refined_from_starts": len(starts),
-            "refine_seconds": round(time.perf_counter() - t0, 1)}
+            "ddelta_rms": float(r.ddelta_rms[0])}
 
 
 def local_search(f: Callable[[np.ndarray], np.ndarray], x: np.ndarray, fx: float,

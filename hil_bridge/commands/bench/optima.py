@@ -34,8 +34,7 @@ def register(bsub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from hil_bridge.cliargs import check_scenario
-    from sim_ecu.optima import COMMAND, dense_optimum
-    from sim_ecu.scenarios import NOISE_DAYS, SCENARIO_NAMES
+    from sim_ecu.scenarios import SCENARIO_NAMES
 
     if args.scenarios is None:
         names = list(SCENARIO_NAMES)
@@ -49,23 +48,32 @@ def run(args: argparse.Namespace) -> int:
         result: dict = json.loads(out.read_text()) if out.exists() else {}
     except (OSError, ValueError) as exc:
         raise UserError(f"--out {out}: not a readable optima file ({exc})") from None
-    if args.refine:
-        refine(args, names, result, out)
-    for n in names if not args.refine else ():
-        if args.missing_only and n in result:
-            continue
-        print(f"[optima] {n}: {2 ** args.log2_n} Sobol θ × {NOISE_DAYS} noise days + refinement …",
-              file=sys.stderr, flush=True)
-        result[n] = dense_optimum(n, log2_n=args.log2_n,
-                                  progress=lambda m: print("  " + m, file=sys.stderr, flush=True))
-        result[n]["command"] = f"{COMMAND} --scenarios {n} --log2-n {args.log2_n}"
-        out.write_text(json.dumps(result, indent=2) + "\n")
+    (refine if args.refine else search)(args, names, result, out)
     add_fidelity_gap(result)
     add_sim_to_car_gap(result)
     if not args.json:
         print(optima_table(result))
     write_result(args, result)
     return 0
+
+
+def _progress(message: str) -> None:
+    print("  " + message, file=sys.stderr, flush=True)
+
+
+def search(args: argparse.Namespace, names: list[str], result: dict, out: Path) -> None:
+    """A new dense search for each scenario (written to ``out`` as each one finishes)."""
+    from sim_ecu.optima import COMMAND, dense_optimum
+    from sim_ecu.scenarios import NOISE_DAYS
+
+    for n in names:
+        if args.missing_only and n in result:
+            continue
+        print(f"[optima] {n}: {2 ** args.log2_n} Sobol θ × {NOISE_DAYS} noise days + refinement …",
+              file=sys.stderr, flush=True)
+        result[n] = dense_optimum(n, log2_n=args.log2_n, progress=_progress)
+        result[n]["command"] = f"{COMMAND} --scenarios {n} --log2-n {args.log2_n}"
+        out.write_text(json.dumps(result, indent=2) + "\n")
 
 
 def refine(args: argparse.Namespace, names: list[str], result: dict, out: Path) -> None:
@@ -87,8 +95,7 @@ def refine(args: argparse.Namespace, names: list[str], result: dict, out: Path) 
         starts = [r["theta"] for k, r in result.items() if k != n and not k.startswith("_")]
         starts += [e[n]["theta"] for e in extra if n in e]
         print(f"[optima] {n}: refining from {len(starts)} more starts …", file=sys.stderr, flush=True)
-        result[n] = refine_optimum(n, result[n], [np.array(t) for t in starts],
-                                   progress=lambda m: print("  " + m, file=sys.stderr, flush=True))
+        result[n] = refine_optimum(n, result[n], [np.array(t) for t in starts], progress=_progress)
         result[n]["command"] += " && " + " ".join(
             [COMMAND, "--refine", "--scenarios", n] + (["--starts", args.starts] if args.starts else []))
         out.write_text(json.dumps(result, indent=2) + "\n")
