@@ -48,17 +48,22 @@ REGRET_FLOOR = 1e-5  # log plots: regret ≤ 0 (found J ≤ the dense-search J*)
 
 
 def plot_regret(studies: dict, path: str | Path, title: str, labels: dict[str, str]) -> None:
-    """Median simple regret with its min–max band, log scale, one panel per study (Fig. 6/7)."""
+    """Median simple regret with its min–max band, log scale, one panel per study (Fig. 6/7).
+
+    Each method keeps one colour and legend place in every panel: its place in ``labels``."""
     plt = _pyplot()
     names = list(studies)
+    order = {m: i for i, m in enumerate(labels)}
     fig, axes = plt.subplots(1, len(names), figsize=(4.6 * len(names), 3.8), squeeze=False)
     for ax, name in zip(axes[0], names):
-        for i, (method, runs) in enumerate((m, r) for m, r in studies[name].items()
-                                           if not m.startswith("_")):
-            arr = np.maximum(np.asarray(runs, dtype=float), REGRET_FLOOR)
+        methods = sorted((m for m in studies[name] if not m.startswith("_")),
+                         key=lambda m: order.get(m, len(order)))
+        for method in methods:
+            colour = f"C{order.get(method, len(order)) % 10}"
+            arr = np.maximum(np.asarray(studies[name][method], dtype=float), REGRET_FLOOR)
             q = np.arange(1, arr.shape[1] + 1)
-            ax.plot(q, np.median(arr, axis=0), color=f"C{i}", label=labels.get(method, method))
-            ax.fill_between(q, arr.min(axis=0), arr.max(axis=0), color=f"C{i}", alpha=0.2)
+            ax.plot(q, np.median(arr, axis=0), color=colour, label=labels.get(method, method))
+            ax.fill_between(q, arr.min(axis=0), arr.max(axis=0), color=colour, alpha=0.2)
         ax.set_yscale("log")
         ax.set_xlabel("HF evaluations")
         ax.set_ylabel("simple regret")

@@ -17,7 +17,7 @@ from hil_bridge.errors import UserError
 
 FIG6 = ("study1", "study2", "study3")
 FIG7 = ("D+1%", "D+5%", "D+10%")
-FIG6_METHODS, FIG7_METHODS = "ar1,nargp,sfgp", "ar1,sfgp"
+FIG6_METHODS, FIG7_METHODS = "ar1,nargp,sfgp,ar1_fa", "ar1,sfgp"
 
 
 def register(bsub: argparse._SubParsersAction) -> None:
@@ -134,6 +134,7 @@ def run(args: argparse.Namespace) -> int:
             "n_init": args.n_init, "n_hf": args.n_hf, "seed": args.seed, "prior": args.prior,
             "summary": {s: summarise(r) for s, r in result.items()},
             "command": "hil-tune bench regret" + (" --fig7" if args.fig7 else "")
+            + (f" --methods {','.join(methods)}" if args.methods is not None else "")
             + (" --prior paper" if args.prior == "paper" else "")}
     meta["failed_proposals_total"] = {s: {m: int(sum(v)) for m, v in f.items()}
                                       for s, f in failures.items()}
