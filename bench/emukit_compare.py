@@ -1,6 +1,6 @@
 """Compare the tuner's GP models with Emukit's on Currin, Park and Borehole (issue 12).
 
-For each function and each of 5 random designs (LF and HF drawn independently, uniform on
+For each function and each of 5 random designs (``--designs``, default 0-4) (LF and HF drawn independently, uniform on
 [0,1]^d, not nested) the script fits
 
 - Emukit's AR1 (``GPyLinearMultiFidelityModel`` + ``LinearMultiFidelityKernel``, Matérn-5/2 ARD),
@@ -17,7 +17,7 @@ tuner / Emukit on the same design (SFGP against the GPy HF-only GP). Medians ove
 Emukit is not a dependency of the project. Run with a separate environment that has it::
 
     python3 -m venv /work/emukit-venv && /work/emukit-venv/bin/pip install "emukit[gpy]"
-    PYTHONPATH=/work/wt12 /work/emukit-venv/bin/python bench/emukit_compare.py
+    PYTHONPATH=. /work/emukit-venv/bin/python bench/emukit_compare.py
 
 torch/BoTorch are taken from the project's environment (``--site``, default the main venv's
 site-packages, appended AFTER Emukit's own packages). Emukit's numbers are cached in
@@ -115,6 +115,20 @@ def tuner_rmse(fn, X_lf, X_hf, X_test, opts: dict) -> dict[str, float]:
     return out
 
 
+def _design_seeds(text: str) -> list[int]:
+    try:
+        if "-" in text:
+            lo, hi = (int(v) for v in text.split("-"))
+            seeds = list(range(lo, hi + 1))
+        else:
+            seeds = [int(v) for v in text.split(",")]
+    except ValueError:
+        raise SystemExit(f"--designs: give 'a-b' or a comma-separated list, got {text!r}") from None
+    if not seeds or min(seeds) < 0:
+        raise SystemExit(f"--designs: give non-negative design seeds, got {text!r}")
+    return seeds
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--site", default=DEFAULT_SITE, help="site-packages with torch/BoTorch")
@@ -123,8 +137,12 @@ def main() -> int:
     ap.add_argument("--emukit-only", action="store_true", help="only fill the Emukit cache")
     ap.add_argument("--opts", default="{}", help="JSON dict of fit_model options, e.g. '{\"prior\": \"paper\"}'")
     ap.add_argument("--cases", default=",".join(CASES), help="comma-separated functions")
+    ap.add_argument("--designs", default=f"0-{N_DESIGNS - 1}",
+                    help="design seeds, 'a-b' or comma-separated (default %(default)s; the models' "
+                    "defaults were chosen on 0-4, so 5-9 are a held-out check)")
     ap.add_argument("--out", default=str(HERE / "results" / "emukit_compare.json"))
     args = ap.parse_args()
+    designs = _design_seeds(args.designs)
     if args.site not in sys.path:
         sys.path.append(args.site)  # after the running environment's own packages
     import torch
@@ -141,7 +159,7 @@ def main() -> int:
         (n_lf, n_hf), fn = CASES[name], TEST_FUNCTIONS[name]
         X_test = test_points(fn.d)
         per_design = []
-        for s in range(N_DESIGNS):
+        for s in designs:
             X_lf, X_hf = design(fn, n_lf, n_hf, s)
             key = f"{name}/{s}"
             if key not in cache:
@@ -165,9 +183,11 @@ def main() -> int:
         return 0
     result = {
         "what": "RMSE of the HF posterior mean on 1000 uniform test points; ratio tuner / Emukit "
-                "on the same design (sfgp vs a GPy HF-only GP), median over 5 random designs",
+                f"on the same design (sfgp vs a GPy HF-only GP), median over designs {args.designs}",
+        "designs": designs,
         "tuner_opts": opts,
-        "command": "PYTHONPATH=/work/wt12 /work/emukit-venv/bin/python bench/emukit_compare.py",
+        "command": "PYTHONPATH=. /work/emukit-venv/bin/python bench/emukit_compare.py"
+                   + (f" --designs {args.designs}" if args.designs != f"0-{N_DESIGNS - 1}" else ""),
         "median_ratio": {n: r["median_ratio"] for n, r in rows.items()},
         "goal": "every median ratio <= 1.0",
         "met": all(v <= 1.0 for r in rows.values() for v in r["median_ratio"].values()),

@@ -13,6 +13,11 @@ one; two ways of fitting the hyperparameters (``prior=``):
 2. ρ, δ (variance, lengthscales) and the HF noise on the HF data given the LF posterior at the HF
    points — y_H ~ N(ρ·μ_L + β, ρ²·Σ_L + k_δ + σ²) — with β (δ's mean) integrated out under a flat
    prior (restricted likelihood). Matrices are n_HF × n_HF, so a handful of restarts is cheap.
+   Measured and not used: a third step, a joint MAP polish of all hyperparameters (the LF
+   kernel's too) from 5 HF points on. It took the RMSE ratio to Emukit on Currin from 1.33 to
+   1.05 (1.46 → 1.03 on five held-out designs; step 1 sees 12 LF points alone and biases ρ low),
+   but on the study LF sets the regret after 10 laps went 0.036 → 0.043, 0.035 → 0.033,
+   0.026 → 0.024 (5 trials) and the fit took 0.3–0.5 s longer (issue 12's closing note).
 Outputs are standardised with the LF data's mean and scale, for both fidelities (one transform:
 ρ keeps its meaning in original units). Why each piece (measured, issue 12):
 - The joint fit with a free HF constant collapsed with 1–3 HF points: c_H absorbs the data, then
