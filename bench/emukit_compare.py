@@ -1,7 +1,7 @@
 """Compare the tuner's GP models with Emukit's on Currin, Park and Borehole (issue 12).
 
-For each function and each of 5 random designs (``--designs``, default 0-4) (LF and HF drawn independently, uniform on
-[0,1]^d, not nested) the script fits
+For each function and each random design (``--designs``, default 0-4; LF and HF drawn
+independently, uniform on [0,1]^d, not nested) the script fits
 
 - Emukit's AR1 (``GPyLinearMultiFidelityModel`` + ``LinearMultiFidelityKernel``, Matérn-5/2 ARD),
   Emukit's NARGP (``NonLinearMultiFidelityModel`` with ``make_non_linear_kernels(Matern52)``, its

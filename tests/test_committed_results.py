@@ -36,3 +36,17 @@ def test_lf_sets_re_simulate_to_their_costs(path):
     pick = np.random.default_rng(0).choice(len(lf), 3, replace=False)
     again = simulate_scenario(lf.theta[pick], lf.scenario, weights=lf.weights)
     np.testing.assert_allclose(lf.cost[pick], again.cost, rtol=1e-9)
+
+
+CHECK = json.loads((RESULTS / "optima_check.json").read_text())
+
+
+@pytest.mark.parametrize("name", sorted(CHECK))
+def test_the_independent_search_does_not_beat_j_star(name):
+    """bench/optima_check.py's θ re-simulates to its J, and that J is not 0.1 % below J*
+    (issue 11); its J* is today's optima.json's."""
+    r = CHECK[name]
+    assert r["j_star"] == OPTIMA[name]["cost"]
+    again = simulate_scenario([r["theta"]], name)
+    assert again.cost[0] == pytest.approx(r["cost"], rel=1e-9)
+    assert again.cost[0] >= 0.999 * OPTIMA[name]["cost"]
