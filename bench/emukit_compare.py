@@ -39,6 +39,7 @@ import numpy as np
 
 CASES = {"currin": (12, 5), "park": (30, 5), "borehole": (60, 5)}
 N_DESIGNS, N_TEST = 5, 1000
+DEFAULT_DESIGNS = f"0-{N_DESIGNS - 1}"
 NOISE = 1e-5  # Emukit's fixed noise variance, relative to each fidelity's data variance
 MODELS = ("ar1", "nargp", "sfgp")
 HERE = Path(__file__).resolve().parent
@@ -137,7 +138,7 @@ def main() -> int:
     ap.add_argument("--emukit-only", action="store_true", help="only fill the Emukit cache")
     ap.add_argument("--opts", default="{}", help="JSON dict of fit_model options, e.g. '{\"prior\": \"paper\"}'")
     ap.add_argument("--cases", default=",".join(CASES), help="comma-separated functions")
-    ap.add_argument("--designs", default=f"0-{N_DESIGNS - 1}",
+    ap.add_argument("--designs", default=DEFAULT_DESIGNS,
                     help="design seeds, 'a-b' or comma-separated (default %(default)s; the models' "
                     "defaults were chosen on 0-4, so 5-9 are a held-out check)")
     ap.add_argument("--out", default=str(HERE / "results" / "emukit_compare.json"))
@@ -187,7 +188,7 @@ def main() -> int:
         "designs": designs,
         "tuner_opts": opts,
         "command": "PYTHONPATH=. /work/emukit-venv/bin/python bench/emukit_compare.py"
-                   + (f" --designs {args.designs}" if args.designs != f"0-{N_DESIGNS - 1}" else ""),
+                   + (f" --designs {args.designs}" if args.designs != DEFAULT_DESIGNS else ""),
         "median_ratio": {n: r["median_ratio"] for n, r in rows.items()},
         "goal": "every median ratio <= 1.0",
         "met": all(v <= 1.0 for r in rows.values() for v in r["median_ratio"].values()),

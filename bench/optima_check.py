@@ -1,7 +1,8 @@
 """An independent global search against bench/results/optima.json (issue 11: "an independent
 global search does not beat optima.json's J* by more than 0.1 %").
 
-Independent of ``sim_ecu.optima`` (the search that wrote optima.json): scipy's own
+Independent of the search in ``sim_ecu.optima`` that wrote optima.json (only its J is shared):
+scipy's own
 ``differential_evolution`` (strategy rand1bin, Latin-hypercube start, its own seeds, nothing
 seeded from optima.json), then scipy's Nelder–Mead from the best point. The objective is the
 same J as everywhere — ``simulate_scenario`` over the scenario's noise days, failures at the
@@ -27,21 +28,22 @@ from scipy.optimize import differential_evolution, minimize
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from sim_ecu.lap import simulate_scenario
+from sim_ecu.optima import scenario_cost
 
 RESULTS = ROOT / "bench" / "results"
 
 
 class Objective:
-    """J of a batch of θ on one scenario, counting the θ it was asked for."""
+    """The scenario's J (``sim_ecu.optima.scenario_cost``, the J every search minimises),
+    counting the θ it was asked for."""
 
     def __init__(self, name: str) -> None:
-        self.name, self.evaluations = name, 0
+        self._cost, self.evaluations = scenario_cost(name), 0
 
     def __call__(self, theta: np.ndarray) -> np.ndarray:
-        x = np.clip(np.atleast_2d(theta), 0.0, 1.0)
+        x = np.atleast_2d(theta)
         self.evaluations += len(x)
-        return simulate_scenario(x, self.name).cost
+        return self._cost(x)
 
 
 def check(name: str, seed: int, popsize: int, maxiter: int) -> dict:

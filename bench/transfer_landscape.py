@@ -22,7 +22,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from sim_ecu.lap import simulate_scenario
-from sim_ecu.optima import local_search
+from sim_ecu.optima import local_search, scenario_cost
 
 STUDIES = ("study1", "study2", "study3", "D+1%", "D+5%", "D+10%")
 OUT = ROOT / "bench" / "results" / "transfer_landscape.json"
@@ -35,9 +35,7 @@ def main() -> int:
     result: dict = {"n_theta": len(X), "nominal_completed_share": float(nominal.completed.mean()),
                     "j_star_nominal": optima["nominal"]["cost"], "studies": {}}
     rng = np.random.default_rng(0)
-
-    def f(theta: np.ndarray) -> np.ndarray:
-        return simulate_scenario(np.clip(theta, 0.0, 1.0), "nominal").cost
+    f = scenario_cost("nominal")
 
     for s in STUDIES:
         r = simulate_scenario(X, s)

@@ -56,10 +56,9 @@ def plot_regret(studies: dict, path: str | Path, title: str, labels: dict[str, s
     order = {m: i for i, m in enumerate(labels)}
     fig, axes = plt.subplots(1, len(names), figsize=(4.6 * len(names), 3.8), squeeze=False)
     for ax, name in zip(axes[0], names):
-        methods = sorted((m for m in studies[name] if not m.startswith("_")),
-                         key=lambda m: order.get(m, len(order)))
-        for method in methods:
-            colour = f"C{order.get(method, len(order)) % 10}"
+        place = {m: order.get(m, len(order)) for m in studies[name] if not m.startswith("_")}
+        for method in sorted(place, key=place.get):
+            colour = f"C{place[method] % 10}"
             arr = np.maximum(np.asarray(studies[name][method], dtype=float), REGRET_FLOOR)
             q = np.arange(1, arr.shape[1] + 1)
             ax.plot(q, np.median(arr, axis=0), color=colour, label=labels.get(method, method))

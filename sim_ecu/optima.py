@@ -28,7 +28,10 @@ from tuner.objective import SIM_FAILURE_COST
 COMMAND = "hil-tune bench optima"
 
 
-def _objective(name: str, failure_cost: float) -> Callable[[np.ndarray], np.ndarray]:
+def scenario_cost(name: str, failure_cost: float = SIM_FAILURE_COST
+                  ) -> Callable[[np.ndarray], np.ndarray]:
+    """θ [n, 6] → the scenario's J [n], θ clipped to the box: what every search here minimises
+    (optimisers step outside [0, 1]; the clip keeps them on its faces)."""
     get_scenario(name)  # an unknown name fails here, not in the middle of the search
 
     def f(theta: np.ndarray) -> np.ndarray:
@@ -50,7 +53,7 @@ def dense_optimum(
     progress: Callable[[str], None] | None = None,
 ) -> dict:
     """J* and θ* of scenario ``name`` (see the module docstring)."""
-    f = _objective(name, failure_cost)
+    f = scenario_cost(name, failure_cost)
     t0 = time.perf_counter()
     theta = qmc.Sobol(6, scramble=True, seed=seed).random_base2(log2_n)
     costs = np.concatenate([f(theta[i : i + 4096]) for i in range(0, len(theta), 4096)])
@@ -101,7 +104,7 @@ def refine_optimum(name: str, entry: dict, starts: list[np.ndarray], *, seed: in
     The landscape has narrow basins within 1–3 % of each other that one search can miss; the
     optima of the neighbouring scenarios (and of earlier runs) are good places to look.
     """
-    f = _objective(name, failure_cost)
+    f = scenario_cost(name, failure_cost)
     t0 = time.perf_counter()
     known = [(np.clip(np.asarray(x0, dtype=float), 0.0, 1.0), None) for x0 in starts]
     best_x, best_f = _refine_from(f, np.array(entry["theta"], dtype=float), entry["cost"], known,
@@ -184,4 +187,4 @@ def polish(f: Callable[[np.ndarray], np.ndarray], x: np.ndarray, fx: float, maxf
 
 def cost_at(name: str, theta, failure_cost: float = SIM_FAILURE_COST) -> float:
     """J of one θ on a scenario (for the fidelity-gap table)."""
-    return float(_objective(name, failure_cost)(np.atleast_2d(theta))[0])
+    return float(scenario_cost(name, failure_cost)(np.atleast_2d(theta))[0])
