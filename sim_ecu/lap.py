@@ -13,9 +13,10 @@ floats, :data:`~sim_ecu.xp.SCALAR`, ~10× faster at n = 1 and what the ECU steps
   :func:`dbc.lap_contract.limit_crossed`, the bridge's check too — or when the lap takes longer
   than ``max_time_factor`` × the planned lap time. A failed lap costs ``failure_cost`` (0.5 in
   the simulation studies).
-- J comes from :func:`tuner.objective.cost_rows` (the batch form of ``cost_terms``) over the
-  samples of the lap (k = 0 … N−1, taken at the start of each controller period), from the
-  *measured* e_y, e_ψ (what the ECU streams) and the commanded δ.
+- J comes from :func:`tuner.objective.cost_rows` (one lap, as ``cost_terms``) or ``cost_columns``
+  (a batch of laps of many lengths) over the samples of the lap (k = 0 … N−1, taken at the start
+  of each controller period), from the *measured* e_y, e_ψ (what the ECU streams) and the
+  commanded δ.
 """
 
 from __future__ import annotations
@@ -41,7 +42,13 @@ from sim_ecu.scenarios import NOISE_DAYS, NOMINAL, SIM_EFFECTS, PlantEffects, ge
 from sim_ecu.track import TrackSpec, default_track
 from sim_ecu.vehicle import Drivetrain, VehicleParams, derivative_kernel
 from sim_ecu.xp import SCALAR, VEC
-from tuner.objective import DEFAULT_WEIGHTS, SIM_FAILURE_COST, cost_rows, model_cost
+from tuner.objective import (
+    DEFAULT_WEIGHTS,
+    SIM_FAILURE_COST,
+    cost_columns,
+    cost_rows,
+    model_cost,
+)
 
 TRACE_KEYS = ("t", "s", "x", "y", "v", "e_y", "e_psi", "delta")
 
@@ -181,15 +188,16 @@ class ClosedLoop:
             delta = target
         else:
             delta = delta_cmd
-        self.delta_act = delta
-        sd, cd = xp.sin(delta), xp.cos(delta)
+        self.delta_act = d = delta
+        sd, cd = xp.sincos(d)
+        fs, fc = Fx * sd, Fx * cd  # held over the period, like δ
         px, py, psi, vx, vy, w = self.px, self.py, self.psi, self.vx, self.vy, self.w
         h, f_ = 0.5 * dt, self._f
-        k1 = f_(psi, vx, vy, w, delta, sd, cd, Fx)
-        k2 = f_(psi + h * k1[2], vx + h * k1[3], vy + h * k1[4], w + h * k1[5], delta, sd, cd, Fx)
-        k3 = f_(psi + h * k2[2], vx + h * k2[3], vy + h * k2[4], w + h * k2[5], delta, sd, cd, Fx)
-        k4 = f_(psi + dt * k3[2], vx + dt * k3[3], vy + dt * k3[4], w + dt * k3[5], delta, sd, cd,
-                Fx)
+        k1 = f_(psi, vx, vy, w, d, sd, cd, fs, fc)
+        k2 = f_(psi + h * k1[2], vx + h * k1[3], vy + h * k1[4], w + h * k1[5], d, sd, cd, fs, fc)
+        k3 = f_(psi + h * k2[2], vx + h * k2[3], vy + h * k2[4], w + h * k2[5], d, sd, cd, fs, fc)
+        k4 = f_(psi + dt * k3[2], vx + dt * k3[3], vy + dt * k3[4], w + dt * k3[5], d, sd, cd, fs,
+                fc)
         f = dt / 6.0
         self.px = px + f * (k1[0] + 2.0 * k2[0] + 2.0 * k3[0] + k4[0])
         self.py = py + f * (k1[1] + 2.0 * k2[1] + 2.0 * k3[1] + k4[1])
@@ -414,20 +422,22 @@ def _run_batch(loop: ClosedLoop, rec_keys):
     """Many cars on numpy; cars whose lap has ended are dropped from the arrays."""
     n, L, dt = loop.n, loop.ref.length, loop.cfg.dt
     fail, fail_psi = loop.setup.fail_e_y, loop.setup.fail_e_psi
-    # [step, car]: written one row per step; only rows 0 … n_samples (incl.) are ever read
-    rec = {k: np.empty((loop.max_steps + 1, n)) for k in rec_keys}
+    # [step, car]: written one row per step while the car runs; zeros elsewhere, which the
+    # scoring's running sums pass over (np.empty's garbage could overflow there and warn)
+    rec = {k: np.zeros((loop.max_steps + 1, n)) for k in rec_keys}
     n_samples = np.zeros(n, dtype=int)
     lap_time = np.full(n, np.nan)
     max_e, max_psi = np.zeros(n), np.zeros(n)
     completed = np.zeros(n, dtype=bool)
     ids = np.arange(n)  # cars still running, in the loop's order
+    cols = slice(None)  # where their samples go: a slice while all run (5× cheaper), else ids
     s_prev = np.zeros(n)  # arc length at the previous sample, aligned with ids
     run_max = np.zeros(n)  # max |e_y| over the samples before this one, aligned with ids
     run_max_psi = np.zeros(n)  # max |e_ψ| likewise
     for k in range(loop.max_steps + 1):
         sample = loop.step()
         for key in rec_keys:
-            rec[key][k, ids] = sample[_COL[key]]
+            rec[key][k, cols] = sample[_COL[key]]
         s_now, abs_e_y, abs_e_psi = sample[3], np.abs(sample[0]), np.abs(sample[1])
         done = s_now >= L
         # dbc.lap_contract.limit_crossed, for every car at once
@@ -450,6 +460,7 @@ def _run_batch(loop: ClosedLoop, rec_keys):
             if not keep.any():
                 break
             ids, s_now = ids[keep], s_now[keep]
+            cols = ids
             new_max, new_max_psi = new_max[keep], new_max_psi[keep]
             loop.take(np.flatnonzero(keep))
         s_prev, run_max, run_max_psi = s_now, new_max, new_max_psi
@@ -458,16 +469,19 @@ def _run_batch(loop: ClosedLoop, rec_keys):
 
 def _score(rec, n_samples, completed, lap_time, max_e, max_psi, dt, failure_cost, weights,
            want_traces) -> LapResults:
-    """J and its terms for every car, scored in groups of equal length (the laps of a batch end
-    within a few samples of each other, so this is a few calls instead of one per car)."""
+    """J and its terms for every car from the record [step, car]: one car's lap as one row
+    (:func:`~tuner.objective.cost_rows`, as the bridge scores a lap), a batch's laps of many
+    lengths in one pass (:func:`~tuner.objective.cost_columns`). A lap of < 3 samples has none."""
     n = len(n_samples)
-    terms = np.full((4, n), np.nan)
-    for m in np.unique(n_samples[n_samples >= 3]):
-        cars = np.flatnonzero(n_samples == m)
-        # np.take along the car axis is ~10× faster than fancy indexing here
-        rows = cost_rows(*(np.take(rec[k][:m], cars, axis=1).T for k in ("e_y", "e_psi", "delta")),
-                         dt, weights)
-        terms[:, cars] = np.stack(rows)
+    keys = ("e_y", "e_psi", "delta")
+    if n == 1:
+        m = max(int(n_samples[0]), 3)
+        terms = np.stack(cost_rows(*(rec[k][:m].T for k in keys), dt, weights))
+    else:
+        m = max(int(n_samples.max()), 3)
+        terms = np.stack(cost_columns(*(rec[k][:m] for k in keys), np.maximum(n_samples, 3), dt,
+                                      weights))
+    terms[:, n_samples < 3] = np.nan
     traces = None
     if want_traces:
         traces = []

@@ -79,30 +79,31 @@ class VehicleParams:
 
 def derivative_kernel(xp, p: VehicleParams):
     """The right-hand side of eq. (2) for one plant, as a function of the unpacked state:
-    ``f(psi, vx, vy, w, delta, sin_d, cos_d, Fx) -> (ṗx, ṗy, ψ̇, v̇x, v̇y, ω̇)``.
+    ``f(psi, vx, vy, w, delta, sin_d, cos_d, fx_sin, fx_cos) -> (ṗx, ṗy, ψ̇, v̇x, v̇y, ω̇)``.
 
     The lap integrator calls it four times per controller period, so the plant's constants and
     the namespace's functions are bound once here rather than looked up in every call (a third of
-    the single-car step time). δ enters with its sine and cosine, computed once per period (δ is
-    held over it). v_x in the slip angles is kept ≥ 1 m/s.
+    the single-car step time). δ and F_x are held over the period, so δ enters with its sine and
+    cosine and F_x as F_x·sin δ and F_x·cos δ, each computed once per period. v_x in the slip
+    angles is kept ≥ 1 m/s.
     """
-    atan, sin, cos, maximum = xp.arctan, xp.sin, xp.cos, xp.maximum
+    atan, sin, sincos, maximum = xp.arctan, xp.sin, xp.sincos, xp.maximum
     lf, lr, Iz, inv_m = p.lf, p.lr, p.Iz, 1.0 / p.m
     Bf, Cf, Df, Br, Cr, Dr = p.Bf, p.Cf, p.Df, p.Br, p.Cr, p.Dr
 
-    def f(psi, vx, vy, w, delta, sin_d, cos_d, Fx):
+    def f(psi, vx, vy, w, delta, sin_d, cos_d, fx_sin, fx_cos):
         inv_vx = 1.0 / maximum(vx, 1.0)
         alpha_f = delta - atan((vy + w * lf) * inv_vx)
         alpha_r = -atan((vy - w * lr) * inv_vx)
         Ff = Df * sin(Cf * atan(Bf * alpha_f))  # eq. (3)
         Fr = Dr * sin(Cr * atan(Br * alpha_r))
-        fy_front = Fx * sin_d + Ff * cos_d
-        c, s = cos(psi), sin(psi)
+        fy_front = fx_sin + Ff * cos_d
+        s, c = sincos(psi)
         return (
             vx * c - vy * s,
             vx * s + vy * c,
             w,
-            (Fx * cos_d - Ff * sin_d) * inv_m + vy * w,
+            (fx_cos - Ff * sin_d) * inv_m + vy * w,
             (fy_front + Fr) * inv_m - vx * w,
             (fy_front * lf - Fr * lr) / Iz,
         )
@@ -119,8 +120,9 @@ def dynamics(x, delta, Fx, p: VehicleParams) -> np.ndarray:
     x = np.asarray(x, dtype=float)
     delta = np.asarray(delta, dtype=float)
     Fx = np.asarray(Fx, dtype=float)
+    sin_d, cos_d = np.sin(delta), np.cos(delta)
     out = derivative_kernel(VEC, p)(
-        x[..., 2], x[..., 3], x[..., 4], x[..., 5], delta, np.sin(delta), np.cos(delta), Fx
+        x[..., 2], x[..., 3], x[..., 4], x[..., 5], delta, sin_d, cos_d, Fx * sin_d, Fx * cos_d
     )
     return np.stack(np.broadcast_arrays(*out), axis=-1)
 

@@ -52,6 +52,29 @@ def _tan_cos(x):
     return (1.0 - t2) / (1.0 + t2)
 
 
+def _tan_sincos(x):
+    """``(sin x, cos x)`` from one tan: the same operations as :func:`_tan_sin` and
+    :func:`_tan_cos` (so bit for bit their results), with t, t² and 1 + t² shared."""
+    t = np.tan(0.5 * x)
+    t2 = t * t
+    d = 1.0 + t2
+    return (t + t) / d, (1.0 - t2) / d
+
+
+def _np_sincos(x):
+    return np.sin(x), np.cos(x)
+
+
+def _math_sincos(x, _sin=math.sin, _cos=math.cos):  # bound: no module lookups per call
+    return _sin(x), _cos(x)
+
+
+def _vec_clip(a, lo, hi):
+    """``np.clip`` without its Python-level wrappers (a third of its cost at a batch of 1024):
+    the same min-of-max, so the same result."""
+    return np.minimum(np.maximum(a, lo), hi)
+
+
 def _simd_tan() -> bool:
     """Whether numpy runs float64 ``tan`` through a SIMD (AVX-512) loop on this CPU."""
     try:
@@ -67,7 +90,7 @@ def _simd_tan() -> bool:
 #: element on this machine's AVX-512 CPU) but tan, like arctan, with SIMD (~1.3 ns), so where tan
 #: is vectorised the half-angle forms run the batch kernel's 22 sines and cosines per step 2.2×
 #: as fast. Elsewhere numpy's own sin and cos are used.
-VEC_TRIG = (_tan_sin, _tan_cos) if _simd_tan() else (np.sin, np.cos)
+VEC_TRIG = (_tan_sin, _tan_cos, _tan_sincos) if _simd_tan() else (np.sin, np.cos, _np_sincos)
 
 
 def _vec_floor_int(a):
@@ -77,10 +100,11 @@ def _vec_floor_int(a):
 VEC = SimpleNamespace(
     sin=VEC_TRIG[0],
     cos=VEC_TRIG[1],
+    sincos=VEC_TRIG[2],
     arctan=np.arctan,
     abs=np.abs,
     where=np.where,
-    clip=np.clip,
+    clip=_vec_clip,
     minimum=np.minimum,
     maximum=np.maximum,
     floor=np.floor,
@@ -90,6 +114,7 @@ VEC = SimpleNamespace(
 SCALAR = SimpleNamespace(
     sin=math.sin,
     cos=math.cos,
+    sincos=_math_sincos,
     arctan=math.atan,
     abs=abs,
     where=_where,

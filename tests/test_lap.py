@@ -187,3 +187,18 @@ def test_theta_table_maps_both_ways():
     th = np.array(MANUAL)
     assert to_normalised(to_physical(th)) == pytest.approx(th)
     assert to_physical(np.zeros(6)) == pytest.approx([t.low for t in THETA_TABLE])
+
+
+def test_a_batch_of_laps_of_many_lengths_scores_each_lap_as_one_lap_alone():
+    # cost_columns sums each column in one pass, blocks and all; every lap must get the J that
+    # scoring it alone gives (laps here end at many different samples, incl. failed ones)
+    from tuner.objective import cost_columns, cost_rows
+
+    rng = np.random.default_rng(4)
+    T, n = 700, 9
+    e_y, e_psi, delta = (rng.normal(size=(T, n)) for _ in range(3))
+    lengths = np.array([3, 4, 64, 65, 66, 129, 300, 700, 700])
+    got = np.stack(cost_columns(e_y, e_psi, delta, lengths, 0.01))
+    for j, m in enumerate(lengths):
+        alone = cost_rows(e_y[:m, j][None], e_psi[:m, j][None], delta[:m, j][None], 0.01)
+        np.testing.assert_allclose(got[:, j], np.concatenate(alone), rtol=1e-13)

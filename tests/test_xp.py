@@ -36,3 +36,19 @@ def test_wrap_angle_lands_in_minus_pi_to_pi_on_both_paths():
     assert np.all((w >= -math.pi) & (w < math.pi))
     assert np.allclose(np.sin(w), np.sin(a)) and np.allclose(np.cos(w), np.cos(a))
     assert [wrap_angle(SCALAR, float(v)) for v in a] == list(w)
+
+
+def test_sincos_is_bit_for_bit_the_separate_sin_and_cos_on_both_paths():
+    # the kernel takes both from one call; committed J values depend on these exact bits
+    x = np.linspace(-60.0, 60.0, 100_001)
+    s, c = VEC.sincos(x)
+    assert np.array_equal(s, VEC.sin(x)) and np.array_equal(c, VEC.cos(x))
+    for v in (-3.0, 0.0, 0.7, 40.0):
+        assert SCALAR.sincos(v) == (math.sin(v), math.cos(v))
+
+
+def test_vec_clip_equals_numpy_clip_bit_for_bit():
+    rng = np.random.default_rng(1)
+    a, lo = rng.normal(size=1000), rng.normal(size=1000) - 1.0
+    assert np.array_equal(VEC.clip(a, lo, lo + 1.5), np.clip(a, lo, lo + 1.5))
+    assert np.array_equal(VEC.clip(a, -0.5, 0.5), np.clip(a, -0.5, 0.5))

@@ -10,6 +10,7 @@ N−2 interior samples of the lap, while e_y and e_ψ are taken over all N sampl
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -84,6 +85,65 @@ def cost_rows(
     """
     ey, ep = _rms(np.asarray(e_y, dtype=float)), _rms(np.asarray(e_psi, dtype=float))
     dd = _rms(second_difference(delta, dt))
+    return weighted_cost(ey, ep, dd, weights), ey, ep, dd
+
+
+#: Rows per block of :func:`_running_sums_of_squares`: its buffer stays in the CPU's cache.
+_BLOCK_ROWS = 64
+
+
+def _running_sums_of_squares(rows: Callable[[int, int], np.ndarray],
+                             lengths: np.ndarray) -> np.ndarray:
+    """Σ_{t < lengths[j]} q[t, j]² for each column j, where ``rows(a, b)`` gives rows a … b−1 of
+    the time-major [T, n] array q, added in time order.
+
+    Block by block: each block's squares go into a small buffer under the running sum, and one
+    sum down the buffer adds them to it row by row (numpy sums a C-ordered array down its
+    first axis in row order), so no [T, n] temporary is made (np.cumsum along time does the
+    same arithmetic 25× slower on this layout)."""
+    n = lengths.size
+    out = np.empty(n)
+    acc = np.zeros(n)
+    buf = np.empty((_BLOCK_ROWS + 1, n))
+    t = 0
+    for e in np.unique(lengths):
+        while t < e:
+            b = min(e, t + _BLOCK_ROWS)
+            q = rows(t, b)
+            buf[0] = acc
+            np.multiply(q, q, out=buf[1 : b - t + 1])
+            acc = np.sum(buf[: b - t + 1], axis=0)
+            t = b
+        hit = lengths == e
+        out[hit] = acc[hit]
+    return out
+
+
+def cost_columns(
+    e_y: np.ndarray,
+    e_psi: np.ndarray,
+    delta: np.ndarray,
+    lengths: np.ndarray,
+    dt: float,
+    weights: tuple[float, float, float] = DEFAULT_WEIGHTS,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`cost_rows` for laps of different lengths held time-major: column j of the [T, n]
+    arrays is lap j, its samples in rows 0 … ``lengths[j]`` − 1 (≥ 3; rows below are ignored).
+
+    Each lap's sum of squares runs in time order, one pass over all laps (the batch simulator's
+    laps end at many different samples; scoring them in groups of equal length gathered each
+    group's columns from the whole record, which cost as much as the sums).
+    """
+    lengths = np.asarray(lengths, dtype=np.intp)
+    e_y, e_psi, delta = (np.asarray(a, dtype=float) for a in (e_y, e_psi, delta))
+
+    def rms(rows: Callable[[int, int], np.ndarray], n: np.ndarray) -> np.ndarray:
+        return np.sqrt(_running_sums_of_squares(rows, n) / n)
+
+    ey = rms(lambda a, b: e_y[a:b], lengths)
+    ep = rms(lambda a, b: e_psi[a:b], lengths)
+    # δ̈ row t needs δ rows t … t+2
+    dd = rms(lambda a, b: second_difference(delta[a : b + 2].T, dt).T, lengths - 2)
     return weighted_cost(ey, ep, dd, weights), ey, ep, dd
 
 
