@@ -104,7 +104,8 @@ def run_durability(*, kills: int = 50, laps: int = 6, seed: int = 0, workdir: Pa
         # a process group of its own: the kill takes the model worker along, as a crash would
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                 start_new_session=True)
-        _wait_for_kill(proc, session, rng, delay_range)
+        aim = _aim(by_phase, rng)
+        _wait_for_kill(proc, session, rng, delay_range, aim)
         if proc.poll() is not None:  # the run finished before the kill: start the job afresh
             if proc.returncode != 0:
                 raise RuntimeError(f"the demo failed on its own (exit {proc.returncode}): run "
@@ -156,14 +157,29 @@ def run_durability(*, kills: int = 50, laps: int = 6, seed: int = 0, workdir: Pa
 
 #: Share of kills aimed at stage 1 while it runs (it is short; the rest wait until it is done).
 STAGE1_SHARE = 0.2
+#: Share of stage-2 kills aimed at a phase that random times seldom hit (writing θ, ARM, the
+#: commit: tens of milliseconds each), so that every phase is tried, not just mid-lap.
+AIM_SHARE = 0.3
+AIMED = ("write", "arm", "commit")
+#: How long an aimed kill waits for its phase before it falls back to a random moment.
+AIM_TIMEOUT_S = 30.0
+
+
+def _aim(by_phase: dict[str, int], rng: random.Random) -> str | None:
+    """The phase this round's kill waits for (the least-hit of :data:`AIMED`), or None for a
+    random moment."""
+    if rng.random() >= AIM_SHARE:
+        return None
+    return min(AIMED, key=lambda p: (by_phase[p], rng.random()))
 
 
 def _wait_for_kill(proc: subprocess.Popen, session: Path, rng: random.Random,
-                   delay_range: tuple[float, float]) -> None:
-    """Wait a random time before the kill: either within stage 1 (while no LF set is stored),
-    or a random time after the run has started to change the session (its first stage-2 step),
-    so that kills spread over stage 2's phases rather than landing in start-up (imports, the
-    model worker's warm-up) or in a stage 1 that a killed run starts again."""
+                   delay_range: tuple[float, float], aim: str | None = None) -> None:
+    """Wait before the kill: either within stage 1 (while no LF set is stored), or until the run
+    has started to change the session (its first stage-2 step) and then a random time, or until
+    the session shows the ``aim`` phase, so that kills spread over stage 2's phases rather than
+    landing in start-up (imports, the model worker's warm-up) or in a stage 1 that a killed run
+    starts again."""
     state = _read(session)
     in_stage1 = state is None or not state[0]
     if in_stage1 and rng.random() < STAGE1_SHARE:
@@ -175,9 +191,22 @@ def _wait_for_kill(proc: subprocess.Popen, session: Path, rng: random.Random,
             now = _read(session)
             if now is not None and now[0] and _stage2_step(start, now):
                 break
+        if aim is not None and _wait_for_phase(proc, session, aim):
+            return
         deadline = time.monotonic() + rng.uniform(*delay_range)
     while time.monotonic() < deadline and proc.poll() is None:
         time.sleep(0.01)
+
+
+def _wait_for_phase(proc: subprocess.Popen, session: Path, phase: str) -> bool:
+    """Poll the session (every few ms: a write lasts tens of them) until it shows ``phase``;
+    False if the run ended or :data:`AIM_TIMEOUT_S` passed first."""
+    deadline = time.monotonic() + AIM_TIMEOUT_S
+    while time.monotonic() < deadline and proc.poll() is None:
+        if classify(_read(session)) == phase:
+            return True
+        time.sleep(0.003)
+    return False
 
 
 def _stage2_step(start, now) -> bool:
