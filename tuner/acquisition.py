@@ -13,6 +13,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Sequence
 
 import gpytorch
@@ -163,7 +164,10 @@ def optimize_acquisition(
     ``optimize_acqf``). The random initialisation is seeded, so a fixed seed gives a fixed x.
     """
     box = unit_bounds(d) if bounds is None else search_bounds(bounds, d)
-    with manual_seed(0 if seed is None else int(seed)):
+    with manual_seed(0 if seed is None else int(seed)), warnings.catch_warnings():
+        # BoTorch restarts an L-BFGS-B run that ended ABNORMAL itself and keeps the best point
+        # either way; its five-line warning about it only alarmed the operator's console
+        warnings.filterwarnings("ignore", message="Optimization failed", category=RuntimeWarning)
         x, value = optimize_acqf(
             acqf,
             bounds=box,
