@@ -39,6 +39,16 @@ def library_versions() -> dict[str, str]:
     return out
 
 
+def sobol_design(d: int, n: int, seed: int) -> np.ndarray:
+    """n scrambled Sobol points in [0,1]^d: the initial design (n need not be a power of 2,
+    which scipy warns about; its balance is not what a design of a few points is for)."""
+    from scipy.stats import qmc  # lazily, like the rest of stage 1's heavy imports
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)
+        return qmc.Sobol(d, scramble=True, seed=seed).random(n)
+
+
 def _evaluate(objective: Objective, theta: np.ndarray) -> dict[str, np.ndarray]:
     """Call the objective and check what it returned (one value per θ row for every key)."""
     out = objective(theta)
@@ -83,8 +93,6 @@ def run_stage1(
     session takes it only for the same scenario and weights, so that J means the same in both
     fidelities.
     """
-    from scipy.stats import qmc
-
     from tuner.acquisition import improvement_acquisition, ipv_acquisition, optimize_acquisition
     from tuner.models.sfgp import fit_sfgp
 
@@ -110,9 +118,7 @@ def run_stage1(
             if progress is not None:
                 progress(len(rows), n_total, {"theta": theta[i].tolist(), **row})
 
-    with warnings.catch_warnings():  # scipy warns when n is not a power of 2; harmless here
-        warnings.simplefilter("ignore", UserWarning)
-        init = qmc.Sobol(d, scramble=True, seed=seed).random(n_init)
+    init = sobol_design(d, n_init, seed)
     record(init, _evaluate(objective, init), "init")
 
     ipv_seed = int(np.random.default_rng([seed, 1]).integers(2**31))

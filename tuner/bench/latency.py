@@ -41,9 +41,9 @@ def synthetic_costs(theta: np.ndarray, fidelity: str) -> np.ndarray:
 
 
 def _design(n_lf: int, n_hf: int, seed: int) -> tuple[np.ndarray, ...]:
-    from scipy.stats import qmc
+    from tuner.stage1 import sobol_design
 
-    X_lf = qmc.Sobol(DIM, scramble=True, seed=seed).random(n_lf)
+    X_lf = sobol_design(DIM, n_lf, seed)
     X_hf = np.random.default_rng([seed, 1]).random((n_hf, DIM))
     return X_lf, synthetic_costs(X_lf, "lf"), X_hf, synthetic_costs(X_hf, "hf")
 
