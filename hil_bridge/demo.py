@@ -66,13 +66,17 @@ def open_session(s: DemoSettings, proposer=None):
         config = SessionConfig(scenario=LF_SCENARIO, seed=s.seed,
                                failure_handling=s.failure_handling, p_min=s.p_min)
         session = Session.create(s.session, config, proposer=proposer)
+    return session
+
+
+def ensure_lf_data(session, s: DemoSettings) -> None:
+    """Run stage 1 and store its LF set, unless the session has one already (a resume)."""
     if session.lf_dataset() is None:
         t0 = time.perf_counter()
         lf = _stage1(s)
         session.set_lf_data(lf)
         say(f"stage 1: {len(lf)} simulated laps in {time.perf_counter() - t0:.0f} s, "
             f"best simulated J = {lf.best()[1]:.4f}")
-    return session
 
 
 async def _drive(session, client, trial, s: DemoSettings, label: str):
@@ -214,10 +218,13 @@ def run_demo(s: DemoSettings) -> dict[str, Any]:
     s.out.mkdir(exist_ok=True)  # the command line checked it (cliargs.output_dir)
     t0 = time.perf_counter()
     proposer = PrecomputedProposer()
-    proposer.warm_up()  # starts the worker now; stage 1 runs meanwhile
     try:
+        # the session first: a file that is not one is refused at once, not after the worker's
+        # start-up (20 s on a loaded machine)
         session = open_session(s, proposer)
         try:
+            proposer.warm_up()  # starts the worker now; stage 1 runs meanwhile
+            ensure_lf_data(session, s)
             asyncio.run(run_stage2(session, s, proposer))
             return report(session, s, time.perf_counter() - t0)
         finally:

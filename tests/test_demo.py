@@ -45,6 +45,21 @@ def test_demo_refuses_bad_arguments(tmp_path, capsys):
     assert "does not exist" in capsys.readouterr().err
 
 
+
+def test_demo_refuses_a_file_that_is_no_session_before_it_starts_any_work(tmp_path, capsys,
+                                                                          monkeypatch):
+    from hil_bridge.proposer_process import PrecomputedProposer
+
+    started = []
+    monkeypatch.setattr(PrecomputedProposer, "warm_up", lambda self: started.append(1))
+    junk = tmp_path / "junk.db"
+    junk.write_bytes(b"\x93not sqlite at all" * 100)
+    assert main(["demo", "--session", str(junk), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "not a hil-tune session file" in err and "Traceback" not in err
+    assert started == []  # the model worker (20 s to start on a loaded machine) never started
+
+
 @pytest.mark.slow
 def test_resume_drives_an_interrupted_baseline_again_and_counts_only_outcomes(tmp_path, capsys):
     import numpy as np
