@@ -104,7 +104,7 @@ def run_durability(*, kills: int = 50, laps: int = 6, seed: int = 0, workdir: Pa
         # a process group of its own: the kill takes the model worker along, as a crash would
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                                 start_new_session=True)
-        aim = _aim(by_phase, rng)
+        aim = "stage1" if by_phase["stage1"] == 0 else _aim(by_phase, rng)
         _wait_for_kill(proc, session, rng, delay_range, aim)
         if proc.poll() is not None:  # the run finished before the kill: start the job afresh
             if proc.returncode != 0:
@@ -175,14 +175,14 @@ def _aim(by_phase: dict[str, int], rng: random.Random) -> str | None:
 
 def _wait_for_kill(proc: subprocess.Popen, session: Path, rng: random.Random,
                    delay_range: tuple[float, float], aim: str | None = None) -> None:
-    """Wait before the kill: either within stage 1 (while no LF set is stored), or until the run
-    has started to change the session (its first stage-2 step) and then a random time, or until
-    the session shows the ``aim`` phase, so that kills spread over stage 2's phases rather than
-    landing in start-up (imports, the model worker's warm-up) or in a stage 1 that a killed run
-    starts again."""
+    """Wait before the kill: either within stage 1 (while no LF set is stored; always while no
+    kill has hit it, ``aim`` = "stage1"), or until the run has started to change the session (its
+    first stage-2 step) and then a random time, or until the session shows the ``aim`` phase, so
+    that kills spread over stage 2's phases rather than landing in start-up (imports, the model
+    worker's warm-up) or in a stage 1 that a killed run starts again."""
     state = _read(session)
     in_stage1 = state is None or not state[0]
-    if in_stage1 and rng.random() < STAGE1_SHARE:
+    if in_stage1 and (aim == "stage1" or rng.random() < STAGE1_SHARE):
         deadline = time.monotonic() + rng.uniform(0.5, 8.0)
     else:
         start = state
@@ -191,7 +191,7 @@ def _wait_for_kill(proc: subprocess.Popen, session: Path, rng: random.Random,
             now = _read(session)
             if now is not None and now[0] and _stage2_step(start, now):
                 break
-        if aim is not None and _wait_for_phase(proc, session, aim):
+        if aim in AIMED and _wait_for_phase(proc, session, aim):
             return
         deadline = time.monotonic() + rng.uniform(*delay_range)
     while time.monotonic() < deadline and proc.poll() is None:
