@@ -2,9 +2,10 @@
 
 The promise under test (``tuner.session``): write before act, so a killed run resumes with no
 completed lap lost and none counted twice, and ``--laps N`` ends with N proposals that have an
-outcome. Each round starts ``hil-tune demo`` on one session, waits a random time, classifies
-the phase the run is in from the session file itself (no hook in the product), kills it with
-SIGKILL, and checks the session against what it held before: every completed trial is still
+outcome. Each round starts ``hil-tune demo`` on one session, waits a random time (or, for a
+share of the rounds, until the session shows a short phase that random times seldom hit),
+classifies the phase the run is in from the session file itself (no hook in the product), kills
+it with SIGKILL, and checks the session against what it held before: every completed trial is still
 there, completed, with the same J. After the kills, a last run finishes the job.
 
 Phases, as the session file shows them at the kill:

@@ -1,5 +1,6 @@
-"""`hil-tune bench durability`: SIGKILL the demo at ≥ 50 random moments, resume each time, and
-check that no completed lap is lost or counted twice and that the session ends with N outcomes."""
+"""`hil-tune bench durability`: SIGKILL the demo at ≥ 50 moments (random ones, and some aimed at
+stage 1 and at the short write / ARM / commit phases), resume each time, and check that no
+completed lap is lost or counted twice and that the session ends with N outcomes."""
 
 from __future__ import annotations
 
