@@ -469,18 +469,23 @@ def _run_batch(loop: ClosedLoop, rec_keys):
 
 def _score(rec, n_samples, completed, lap_time, max_e, max_psi, dt, failure_cost, weights,
            want_traces) -> LapResults:
-    """J and its terms for every car from the record [step, car]: one car's lap as one row
-    (:func:`~tuner.objective.cost_rows`, as the bridge scores a lap), a batch's laps of many
-    lengths in one pass (:func:`~tuner.objective.cost_columns`). A lap of < 3 samples has none."""
+    """J and its terms for every car from the record [step, car]. Laps that share their length
+    with another are scored all at once (:func:`~tuner.objective.cost_columns`, sums in time
+    order); a lap alone in its length — every single car's — as one row
+    (:func:`~tuner.objective.cost_rows`, as the bridge scores a lap; numpy sums a row pairwise).
+    A lap of < 3 samples has none."""
     n = len(n_samples)
     keys = ("e_y", "e_psi", "delta")
-    if n == 1:
-        m = max(int(n_samples[0]), 3)
-        terms = np.stack(cost_rows(*(rec[k][:m].T for k in keys), dt, weights))
-    else:
-        m = max(int(n_samples.max()), 3)
+    terms = np.full((4, n), np.nan)
+    ends, counts = np.unique(n_samples, return_counts=True)
+    if np.any(counts[ends >= 3] > 1):
+        m = max(int(ends[-1]), 3)
         terms = np.stack(cost_columns(*(rec[k][:m] for k in keys), np.maximum(n_samples, 3), dt,
                                       weights))
+    for m in ends[(counts == 1) & (ends >= 3)]:
+        j = int(np.flatnonzero(n_samples == m)[0])
+        rows = cost_rows(*(np.ascontiguousarray(rec[k][:m, j])[None] for k in keys), dt, weights)
+        terms[:, j] = np.concatenate(rows)
     terms[:, n_samples < 3] = np.nan
     traces = None
     if want_traces:

@@ -202,3 +202,18 @@ def test_a_batch_of_laps_of_many_lengths_scores_each_lap_as_one_lap_alone():
     for j, m in enumerate(lengths):
         alone = cost_rows(e_y[:m, j][None], e_psi[:m, j][None], delta[:m, j][None], 0.01)
         np.testing.assert_allclose(got[:, j], np.concatenate(alone), rtol=1e-13)
+
+
+def test_a_lap_alone_in_its_length_is_scored_bit_for_bit_as_one_row():
+    # the committed LF sets were scored so: stage 1 reproduces them only with these exact bits
+    from sim_ecu.lap import _score
+    from tuner.objective import cost_rows
+
+    rng = np.random.default_rng(5)
+    rec = {k: rng.normal(size=(400, 3)) for k in ("e_y", "e_psi", "delta")}
+    n_samples = np.array([397, 250, 250])
+    r = _score(rec, n_samples, np.ones(3, bool), np.ones(3), np.zeros(3), np.zeros(3), 0.01, 0.5,
+               (1.0, 1.0, 1.0), False)
+    alone = cost_rows(*(rec[k][:397, 0].copy()[None] for k in ("e_y", "e_psi", "delta")), 0.01,
+                      (1.0, 1.0, 1.0))
+    assert (r.e_y_rms[0], r.e_psi_rms[0], r.ddelta_rms[0]) == tuple(float(a[0]) for a in alone[1:])
