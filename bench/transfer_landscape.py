@@ -16,13 +16,14 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from scipy.stats import qmc, spearmanr
+from scipy.stats import spearmanr
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from sim_ecu.lap import simulate_scenario
 from sim_ecu.optima import local_search, scenario_cost
+from tuner.stage1 import sobol_design
 
 STUDIES = ("study1", "study2", "study3", "D+1%", "D+5%", "D+10%")
 OUT = ROOT / "bench" / "results" / "transfer_landscape.json"
@@ -30,7 +31,7 @@ OUT = ROOT / "bench" / "results" / "transfer_landscape.json"
 
 def main() -> int:
     optima = json.loads((ROOT / "bench" / "results" / "optima.json").read_text())
-    X = qmc.Sobol(6, seed=7).random(1024)
+    X = sobol_design(6, 1024, 7)
     nominal = simulate_scenario(X, "nominal")
     result: dict = {"n_theta": len(X), "nominal_completed_share": float(nominal.completed.mean()),
                     "j_star_nominal": optima["nominal"]["cost"], "studies": {}}

@@ -128,11 +128,11 @@ def cost_columns(
     weights: tuple[float, float, float] = DEFAULT_WEIGHTS,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """:func:`cost_rows` for laps of different lengths held time-major: column j of the [T, n]
-    arrays is lap j, its samples in rows 0 … ``lengths[j]`` − 1 (≥ 3; rows below are ignored).
+    arrays is lap j, its samples in rows 0 … ``lengths[j]`` − 1 (≥ 3; later rows are ignored).
 
-    Each lap's sum of squares runs in time order, one pass over all laps (the batch simulator's
-    laps end at many different samples; scoring them in groups of equal length gathered each
-    group's columns from the whole record, which cost as much as the sums).
+    Each lap's sum of squares runs in time order, in one pass over all laps: a batch's laps end
+    at many different samples, and gathering each length's columns apart cost as much as the
+    sums.
     """
     lengths = np.asarray(lengths, dtype=np.intp)
     e_y, e_psi, delta = (np.asarray(a, dtype=float) for a in (e_y, e_psi, delta))
