@@ -59,7 +59,14 @@ def rmse(pred: np.ndarray, y: np.ndarray) -> float:
     return float(np.sqrt(np.mean((np.ravel(pred) - np.ravel(y)) ** 2)))
 
 
-def emukit_rmse(fn, X_lf, X_hf, X_test) -> dict[str, float]:
+def emukit_rmse(fn, X_lf, X_hf, X_test, standardise: bool = False) -> dict[str, float]:
+    """RMSE of Emukit's AR1 and NARGP and of a GPy HF-only GP on one design.
+
+    ``standardise``: fit on standardised outputs, as the tuner's models do (the multi-fidelity
+    models with the LF data's mean and std for both fidelities, the HF-only GP with the HF
+    data's), and map the predictions back — the control that says how much of Emukit's edge
+    comes from fitting zero-mean GPs to the raw outputs (``--controls``).
+    """
     import GPy
     from emukit.model_wrappers.gpy_model_wrappers import GPyMultiOutputWrapper
     from emukit.multi_fidelity.convert_lists_to_array import (
@@ -75,6 +82,9 @@ def emukit_rmse(fn, X_lf, X_hf, X_test) -> dict[str, float]:
 
     d = fn.d
     Y_lf, Y_hf, y_test = fn.low(X_lf)[:, None], fn.high(X_hf)[:, None], fn.high(X_test)
+    mf_c, mf_s = (float(Y_lf.mean()), float(Y_lf.std())) if standardise else (0.0, 1.0)
+    hf_c, hf_s = (float(Y_hf.mean()), float(Y_hf.std())) if standardise else (0.0, 1.0)
+    Y_lf, Y_hf = (Y_lf - mf_c) / mf_s, (Y_hf - mf_c) / mf_s
     X, Y = convert_xy_lists_to_arrays([X_lf, X_hf], [Y_lf, Y_hf])
     X_test_hf = convert_x_list_to_array([X_test, X_test])[len(X_test):]
     out = {}
@@ -85,7 +95,7 @@ def emukit_rmse(fn, X_lf, X_hf, X_test) -> dict[str, float]:
     ar1.mixed_noise.Gaussian_noise_1.fix(NOISE * float(Y_hf.var()))
     wrapped = GPyMultiOutputWrapper(ar1, 2, n_optimization_restarts=5, verbose_optimization=False)
     wrapped.optimize()
-    out["ar1"] = rmse(wrapped.predict(X_test_hf)[0], y_test)
+    out["ar1"] = rmse(wrapped.predict(X_test_hf)[0] * mf_s + mf_c, y_test)
 
     kernels = make_non_linear_kernels(GPy.kern.Matern52, 2, d)
     nargp = NonLinearMultiFidelityModel(X, Y, n_fidelities=2, kernels=kernels, verbose=False,
@@ -93,12 +103,13 @@ def emukit_rmse(fn, X_lf, X_hf, X_test) -> dict[str, float]:
     for m, y in zip(nargp.models, (Y_lf, Y_hf)):
         m.Gaussian_noise.variance.fix(NOISE * float(y.var()))
     nargp.optimize()
-    out["nargp"] = rmse(nargp.predict(X_test_hf)[0], y_test)
+    out["nargp"] = rmse(nargp.predict(X_test_hf)[0] * mf_s + mf_c, y_test)
 
-    gp = GPy.models.GPRegression(X_hf, Y_hf, GPy.kern.Matern52(d, ARD=True))
-    gp.Gaussian_noise.variance.fix(NOISE * float(Y_hf.var()))
+    Y_own = (Y_hf * mf_s + mf_c - hf_c) / hf_s
+    gp = GPy.models.GPRegression(X_hf, Y_own, GPy.kern.Matern52(d, ARD=True))
+    gp.Gaussian_noise.variance.fix(NOISE * float(Y_own.var()))
     gp.optimize_restarts(5, verbose=False, robust=True)  # a failed restart (not PD) is skipped
-    out["sfgp"] = rmse(gp.predict(X_test)[0], y_test)
+    out["sfgp"] = rmse(gp.predict(X_test)[0] * hf_s + hf_c, y_test)
     return out
 
 
@@ -136,6 +147,9 @@ def main() -> int:
     ap.add_argument("--emukit-cache", default=str(HERE / "results" / "emukit_rmse.json"))
     ap.add_argument("--tuner-only", action="store_true", help="Emukit's RMSEs from the cache")
     ap.add_argument("--emukit-only", action="store_true", help="only fill the Emukit cache")
+    ap.add_argument("--controls", action="store_true",
+                    help="Emukit's models on standardised outputs vs on raw ones → "
+                    "bench/results/emukit_controls.json (no tuner models)")
     ap.add_argument("--opts", default="{}", help="JSON dict of fit_model options, e.g. '{\"prior\": \"paper\"}'")
     ap.add_argument("--cases", default=",".join(CASES), help="comma-separated functions")
     ap.add_argument("--designs", default=DEFAULT_DESIGNS,
@@ -153,6 +167,8 @@ def main() -> int:
     from tuner.testfunctions import TEST_FUNCTIONS
 
     opts = json.loads(args.opts)
+    if args.controls:
+        return run_controls(designs, args.cases.split(","), Path(args.emukit_cache))
     cache_path = Path(args.emukit_cache)
     cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
     rows: dict = {}
@@ -195,6 +211,39 @@ def main() -> int:
         "cases": rows,
     }
     Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+def run_controls(designs: list[int], cases: list[str], cache_path: Path) -> int:
+    """Ratio of Emukit's RMSE on standardised outputs to its RMSE on the raw ones, per model."""
+    from tuner.testfunctions import TEST_FUNCTIONS
+
+    cache = json.loads(cache_path.read_text())
+    rows = {}
+    for name in cases:
+        (n_lf, n_hf), fn = CASES[name], TEST_FUNCTIONS[name]
+        X_test = test_points(fn.d)
+        per_design = []
+        for s in designs:
+            X_lf, X_hf = design(fn, n_lf, n_hf, s)
+            std = emukit_rmse(fn, X_lf, X_hf, X_test, standardise=True)
+            raw = cache[f"{name}/{s}"]
+            per_design.append({"design": s, "standardised": std,
+                               "ratio": {m: std[m] / raw[m] for m in MODELS}})
+        med = {m: statistics.median(r["ratio"][m] for r in per_design) for m in MODELS}
+        rows[name] = {"median_ratio": med, "designs": per_design}
+        print(f"{name:9s} " + "  ".join(f"{m} {med[m]:.3f}" for m in MODELS), flush=True)
+    result = {
+        "what": "Emukit's models fitted to standardised outputs (AR1/NARGP: the LF data's mean and "
+                "std for both fidelities; HF-only GP: the HF data's), RMSE ratio to the same "
+                "models on the raw outputs (emukit_rmse.json), median over designs",
+        "command": "PYTHONPATH=. /work/emukit-venv/bin/python bench/emukit_compare.py --controls"
+                   f" --designs {designs[0]}-{designs[-1]}",
+        "designs": designs,
+        "median_ratio": {n: r["median_ratio"] for n, r in rows.items()},
+        "cases": rows,
+    }
+    (HERE / "results" / "emukit_controls.json").write_text(json.dumps(result, indent=1) + "\n")
     return 0
 
 
