@@ -82,19 +82,19 @@ def test_ar1_recovers_rho_two_on_forrester() -> None:
 @pytest.mark.parametrize(
     ("function", "n_lf", "n_hf"), [(CURRIN, 12, 5), (PARK, 30, 5), (BOREHOLE, 60, 5)]
 )
-def test_ar1_predicts_held_out_hf_better_than_sfgp(function, n_lf: int, n_hf: int) -> None:
+def test_multi_fidelity_models_predict_held_out_hf_better_than_sfgp(function, n_lf, n_hf) -> None:
     d = function.d
     X_lf = qmc.Sobol(d, scramble=True, seed=1).random(n_lf)
     X_hf = qmc.Sobol(d, scramble=True, seed=2).random(n_hf)
     X_test = np.random.default_rng(3).random((200, d))
     y_test = function.high(X_test)
     rmse = {}
-    for kind in ("sfgp", "ar1"):
+    for kind in ("sfgp", "ar1", "nargp"):
         model = fit_model(kind, X_lf, function.low(X_lf), X_hf, function.high(X_hf), seed=0)
         with torch.no_grad():
             pred = model.posterior(torch.tensor(X_test)).mean.squeeze(-1).numpy()
         rmse[kind] = float(np.sqrt(np.mean((pred - y_test) ** 2)))
-    assert rmse["ar1"] < rmse["sfgp"], rmse
+    assert rmse["ar1"] < rmse["sfgp"] and rmse["nargp"] < rmse["sfgp"], rmse
 
 
 def test_nargp_variance_grows_where_lf_data_are_missing() -> None:
@@ -196,6 +196,27 @@ def test_ar1_with_few_hf_points_keeps_the_lf_structure(scale: float, n_hf: int) 
         assert rank >= 0.7, (rep, rank)
         # not collapsed: the typical HF uncertainty away from the HF points stays a sizeable
         # fraction of how much the (scaled) cost varies (the issue saw σ ≈ 1e-5 of it)
+        assert sd >= 0.1 * scale * lf_spread, (rep, sd, scale * lf_spread)
+
+
+@pytest.mark.parametrize("scale", [0.6, 1.8])
+@pytest.mark.parametrize("n_hf", [1, 2, 3])
+def test_nargp_with_few_hf_points_keeps_the_lf_structure(scale: float, n_hf: int) -> None:
+    # As for AR1: with 1-3 HF points the HF mean must follow the LF map (a constant mean made it
+    # fall back to the HF data's mean between the points) and keep its uncertainty.
+    X_lf = qmc.Sobol(6, scramble=True, seed=0).random(64)
+    bias = lambda X: 0.02 + 0.01 * X[:, 1]
+    X_test = torch.tensor(np.random.default_rng(9).random((400, 6)))
+    lf_spread = _lf_cost(X_test.numpy()).std()
+    for rep in range(3):
+        X_hf = np.random.default_rng([rep, n_hf]).random((n_hf, 6))
+        Y_hf = scale * _lf_cost(X_hf) + bias(X_hf)
+        model = fit_model("nargp", X_lf, _lf_cost(X_lf), X_hf, Y_hf, seed=rep)
+        with torch.no_grad():
+            hf, lf = model.posterior(X_test), model.lf.posterior(X_test)
+        rank = spearmanr(hf.mean.squeeze(-1).numpy(), lf.mean.squeeze(-1).numpy())[0]
+        sd = float(hf.variance.sqrt().median())
+        assert rank >= 0.7, (rep, rank)
         assert sd >= 0.1 * scale * lf_spread, (rep, sd, scale * lf_spread)
 
 

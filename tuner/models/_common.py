@@ -15,6 +15,9 @@ Two prior sets (``prior=`` of every fit function, and of ``fit_model``):
   0.82 / 2.2 / 1.04; on Currin AR1 is worse (1.08 → 1.33; NARGP 1.21 → 1.18, SFGP 1.23 → 1.09).
 - ``"paper"``: Gamma(3, 6) on every lengthscale (shape 3, rate 6: mean 0.5, mode 1/3 on the [0,1]
   inputs), as the paper states for its 6-D θ; with it AR1 is the paper's joint fit (see ar1.py).
+
+The "auto" HF side of AR1 and NARGP shares ``HF_RHO_PRIOR`` and ``DELTA_VARIANCE_PRIOR`` and fits on
+the LF data's standardised scale (``FixedStandardize``): a few HF points cannot set a scale.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from collections.abc import Callable
 
 import numpy as np
 import torch
+from botorch.models.transforms.outcome import Standardize
 from botorch.optim.fit import fit_gpytorch_mll_scipy
 from gpytorch.constraints import Interval
 from gpytorch.kernels import MaternKernel, ScaleKernel
@@ -38,6 +42,13 @@ PRIOR_SETS = ("auto", "paper")
 DEFAULT_PRIOR = "auto"
 NOISE_BOUNDS = (1e-5, 2e-4)  # noise variance on the standardised output scale
 DEFAULT_MAXITER = 200
+# prior="auto", the HF side of AR1 and NARGP, on the scale each fits the HF data on:
+# the fidelities are a priori alike (ρ near 1): ρ = 0 costs 2 nats, a sign flip 4.5 — a pair of
+# HF points that happen to cost the same can no longer switch the LF map off (N(1, 1) let them).
+HF_RHO_PRIOR = (1.0, 0.5)  # Normal(mean, std)
+# δ's variance, Gamma(3, 6): mode 1/3, zero density at 0 — three failed laps at the same cost pull
+# it down to ~0.1, not to 1e-5 (Gamma(2, 20) let them collapse the posterior: measured).
+DELTA_VARIANCE_PRIOR = (3.0, 6.0)
 SCREEN_MAXITER = 10  # iterations each restart gets before the best one is polished
 # L-BFGS-B relative-reduction tolerance. scipy's default (2.2e-9) spends half of the iterations
 # on changes below 1e-5 nats per point; 1e-7 gives the same optimum to ~5 digits (measured).
@@ -121,22 +132,39 @@ def matern_ard(
     active_dims: tuple[int, ...] | None = None,
     lengthscale_prior: tuple[float, float] | Prior | None = LENGTHSCALE_PRIOR,
     ard: bool = True,
+    max_lengthscale: float | None = None,
 ) -> MaternKernel:
     """Matérn-5/2 with one lengthscale per input (one for all if not ``ard``), initialised at the
-    prior's mode. ``lengthscale_prior``: a gpytorch prior, a (shape, rate) Gamma pair, or None.
+    prior's mode. ``lengthscale_prior``: a gpytorch prior, a (shape, rate) Gamma pair, or None;
+    ``max_lengthscale``: an upper bound (default none).
     """
     prior = GammaPrior(*lengthscale_prior) if isinstance(lengthscale_prior, tuple) else lengthscale_prior
+    constraint = None if max_lengthscale is None else Interval(1e-3, max_lengthscale)
     k = MaternKernel(
-        nu=2.5, ard_num_dims=d if ard else None, active_dims=active_dims, lengthscale_prior=prior
+        nu=2.5,
+        ard_num_dims=d if ard else None,
+        active_dims=active_dims,
+        lengthscale_prior=prior,
+        lengthscale_constraint=constraint,
     )
     if prior is not None:
-        k.lengthscale = prior_mode(prior)
+        set_lengthscale(k, torch.tensor(prior_mode(prior), dtype=DTYPE))
     return k.to(DTYPE)
 
 
-def scaled(kernel: MaternKernel, outputscale: float = 1.0) -> ScaleKernel:
+def set_lengthscale(kernel: MaternKernel, value: Tensor) -> None:
+    """Set lengthscales, kept strictly inside the kernel's bounds (an Interval's edge is ±inf raw)."""
+    c = kernel.raw_lengthscale_constraint
+    if isinstance(c, Interval):
+        value = value.clamp(float(c.lower_bound) * 1.001, float(c.upper_bound) * 0.999)
+    kernel.lengthscale = value
+
+
+def scaled(
+    kernel: MaternKernel, outputscale: float = 1.0, outputscale_prior: Prior | None = None
+) -> ScaleKernel:
     """A signal variance on top of ``kernel`` (the base kernel keeps its own lengthscales)."""
-    k = ScaleKernel(kernel).to(DTYPE)
+    k = ScaleKernel(kernel, outputscale_prior=outputscale_prior).to(DTYPE)
     k.outputscale = outputscale
     return k
 
@@ -227,7 +255,7 @@ def sample_gamma(params: tuple[float, float], shape: torch.Size, gen: torch.Gene
 
 def sample_lengthscales(kernel: MaternKernel, gen: torch.Generator) -> None:
     """New lengthscales for a restart, drawn from (around) the kernel's prior."""
-    kernel.lengthscale = sample_from_prior(kernel.lengthscale_prior, kernel.lengthscale.shape, gen)
+    set_lengthscale(kernel, sample_from_prior(kernel.lengthscale_prior, kernel.lengthscale.shape, gen))
 
 
 def sample_from_prior(prior: Prior, shape: torch.Size, gen: torch.Generator) -> Tensor:
@@ -239,3 +267,24 @@ def sample_from_prior(prior: Prior, shape: torch.Size, gen: torch.Generator) -> 
     mode = prior_mode(prior)
     z = torch.randn(*shape, generator=gen, dtype=DTYPE)
     return (mode * torch.exp(0.75 * z)).clamp(0.025, 5.0 * mode)
+
+
+class FixedStandardize(Standardize):
+    """``Standardize`` with a given centre and scale that training data do not overwrite."""
+
+    def __init__(self, centre: float, scale: float) -> None:
+        super().__init__(m=1)
+        self.means = torch.full((1, 1), float(centre), dtype=DTYPE)
+        self.stdvs = torch.full((1, 1), float(scale), dtype=DTYPE)
+        self._stdvs_sq = self.stdvs.pow(2)
+        self._is_trained = torch.tensor(True)
+
+    def forward(
+        self, Y: Tensor, Yvar: Tensor | None = None, X: Tensor | None = None
+    ) -> tuple[Tensor, Tensor | None]:
+        return (Y - self.means) / self.stdvs, None if Yvar is None else Yvar / self._stdvs_sq
+
+    def subset_output(self, idcs: list[int]) -> FixedStandardize:
+        if list(idcs) != [0]:
+            raise RuntimeError("FixedStandardize has one output")
+        return self

@@ -62,12 +62,15 @@ from torch import Tensor
 from tuner.models._common import (
     DEFAULT_MAXITER,
     DEFAULT_PRIOR,
+    DELTA_VARIANCE_PRIOR,
     DIM_SCALED_SCALE,
     DTYPE,
     FTOL,
+    HF_RHO_PRIOR,
     LENGTHSCALE_PRIOR,
     NOISE_BOUNDS,
     SCREEN_MAXITER,
+    FixedStandardize,
     as_two_fidelities,
     check_prior,
     dim_scaled_loc,
@@ -79,13 +82,8 @@ from tuner.models._common import (
 from tuner.models.sfgp import fit_sfgp_cached
 
 RHO_PRIOR = (1.0, 1.0)  # Normal(mean, std)
-# Recursive fit, HF stage (on the LF data's standardised scale):
-# The fidelities are a priori alike (ρ near 1): ρ = 0 costs 2 nats, a sign flip 4.5 — a pair of
-# HF points that happen to cost the same can no longer switch the LF map off (N(1, 1) let them).
-HF_RHO_PRIOR = (1.0, 0.5)  # Normal(mean, std)
-# δ's variance, Gamma(3, 6): mode 1/3, zero density at 0 — three failed laps at the same cost pull
-# it down to ~0.1, not to 1e-5 (Gamma(2, 20) let them collapse the posterior: measured).
-DELTA_VARIANCE_PRIOR = (3.0, 6.0)
+# Recursive fit, HF stage (on the LF data's standardised scale): HF_RHO_PRIOR on ρ and
+# DELTA_VARIANCE_PRIOR on δ's variance (tuner.models._common, shared with NARGP).
 DELTA_LOC_SHIFT = 0.0  # δ's lengthscale prior: the dimension-scaled one, shifted by this (log)
 HF_RANDOM_STARTS = 2
 JITTER = 1e-8
@@ -266,27 +264,6 @@ class AR1GP(SingleTaskGP):
             posterior_transform=posterior_transform,
             **kwargs,
         )
-
-
-class FixedStandardize(Standardize):
-    """``Standardize`` with a given centre and scale that training data do not overwrite."""
-
-    def __init__(self, centre: float, scale: float) -> None:
-        super().__init__(m=1)
-        self.means = torch.full((1, 1), float(centre), dtype=DTYPE)
-        self.stdvs = torch.full((1, 1), float(scale), dtype=DTYPE)
-        self._stdvs_sq = self.stdvs.pow(2)
-        self._is_trained = torch.tensor(True)
-
-    def forward(
-        self, Y: Tensor, Yvar: Tensor | None = None, X: Tensor | None = None
-    ) -> tuple[Tensor, Tensor | None]:
-        return (Y - self.means) / self.stdvs, None if Yvar is None else Yvar / self._stdvs_sq
-
-    def subset_output(self, idcs: list[int]) -> FixedStandardize:
-        if list(idcs) != [0]:
-            raise RuntimeError("FixedStandardize has one output")
-        return self
 
 
 def _with_fidelity(X: Tensor, fidelity: float) -> Tensor:

@@ -15,6 +15,17 @@ Fit in two steps, as in the paper: the LF GP (an SFGP on the LF data), then the 
   on Park (4-D) isotropic x-kernels and the longer modes took the RMSE ratio to Emukit from 4.7
   (paper) to 2.2; on Borehole from 5.0 to 0.8 (bench/emukit_compare.py). The LF GP is the
   per-process memoised one that AR1 uses.
+- ``"auto"`` also gives the HF GP an AR1 part, ρ·u(x) + b with u the LF value on the LF data's
+  standardised scale, integrated out rather than fitted (``TrendKernel``): ρ ~ N(1, 0.5²) as in
+  AR1's HF stage, b ~ N(0, 3²) LF standard deviations, and k_δ's variance ~ Gamma(3, 6) (AR1's
+  prior). The HF outputs are standardised with the LF data's centre and scale, and δ is no
+  longer than the cube's diagonal √d (longer, δ is a constant, which b already is). Why
+  (issue 12, measured): with a constant mean, 5 HF points cannot teach z(f) and the prediction
+  fell back to the HF mean between them; a fitted linear mean took the data and δ collapsed
+  (variance 0.002, lengthscale 0.13); with 3 HF points of similar cost, the HF data's own scale
+  or a δ at ℓ = 39 made the posterior std collapse to ~5 % of the cost's spread. Against Emukit
+  (median RMSE ratio, designs 0–4 / held-out 5–9) this took Currin from 1.18 / 0.80 to
+  0.88 / 0.56, Park 2.22 / 1.26 → 0.94 / 0.27, Borehole 0.79 / 0.71 → 0.21 / 0.05.
 
 Prediction propagates LF uncertainty: f_s = μ_L(x) + σ_L(x)·z_s with FIXED quasi-random normal
 draws z_s (scrambled Sobol, seeded at fit time, so the posterior is a deterministic, smooth
@@ -26,6 +37,7 @@ right for analytic (q = 1) EI/LogEI, not for joint q > 1 sampling.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -36,18 +48,23 @@ from botorch.models.transforms.outcome import Standardize
 from botorch.posteriors import GPyTorchPosterior
 from botorch.sampling.qmc import NormalQMCEngine
 from gpytorch.distributions import MultivariateNormal
+from gpytorch.kernels import Kernel
 from gpytorch.likelihoods import GaussianLikelihood
-from gpytorch.priors import LogNormalPrior
+from gpytorch.means import Mean
+from gpytorch.priors import GammaPrior, LogNormalPrior
 from linear_operator.operators import DiagLinearOperator
 from torch import Tensor
 
 from tuner.models._common import (
     DEFAULT_MAXITER,
     DEFAULT_PRIOR,
+    DELTA_VARIANCE_PRIOR,
     DIM_SCALED_SCALE,
     DTYPE,
+    HF_RHO_PRIOR,
     LENGTHSCALE_PRIOR,
     NOISE_BOUNDS,
+    FixedStandardize,
     as_two_fidelities,
     check_prior,
     dim_scaled_loc,
@@ -68,6 +85,48 @@ RHO_LENGTHSCALE_PRIOR = (3.0, 2.0)  # prior="paper"
 RHO_LOC_SHIFT = 2.0
 F_LOC_SHIFT = 1.0
 ARD_MIN_POINTS_PER_DIM = 3  # the HF GP's x-kernels get one lengthscale per input from 3·d points
+OFFSET_STD = 3.0  # prior="auto": std of the HF offset b, in LF standard deviations (near-flat)
+
+
+class LFTrend:
+    """u(f̃) = α·f̃ + γ: the LF value on the (LF-standardised) scale the HF GP is fitted on.
+
+    The HF GP's AR1 part, ρ·u + b, is integrated out rather than fitted: ρ ~ N(ρ_m, ρ_s²) and
+    b ~ N(0, b_s²) give the mean ρ_m·u and the kernel term ρ_s²·u·u' + b_s² (``TrendKernel``).
+    """
+
+    def __init__(self, alpha: float, gamma: float) -> None:
+        self.alpha, self.gamma = alpha, gamma
+
+    def __call__(self, x: Tensor) -> Tensor:
+        return self.alpha * x[..., -1] + self.gamma
+
+
+class TrendMean(Mean):
+    """ρ_m·u(f̃): the prior mean of the HF GP (no parameters)."""
+
+    def __init__(self, trend: LFTrend, rho_mean: float) -> None:
+        super().__init__()
+        self.trend, self.rho_mean = trend, rho_mean
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.rho_mean * self.trend(x)
+
+
+class TrendKernel(Kernel):
+    """ρ_s²·u(f̃)·u(f̃') + b_s²: the covariance that the unknown ρ and offset b add."""
+
+    has_lengthscale = False
+
+    def __init__(self, trend: LFTrend, rho_std: float, offset_std: float) -> None:
+        super().__init__()
+        self.trend, self.rho_var, self.offset_var = trend, rho_std**2, offset_std**2
+
+    def forward(self, x1: Tensor, x2: Tensor, diag: bool = False, **params: Any) -> Tensor:
+        u1, u2 = self.trend(x1), self.trend(x2)
+        if diag:
+            return self.rho_var * u1 * u2 + self.offset_var
+        return self.rho_var * u1.unsqueeze(-1) * u2.unsqueeze(-2) + self.offset_var
 
 
 class NARGP(Model):
@@ -126,8 +185,16 @@ def build_hf_gp(
     *,
     noise_bounds: tuple[float, float] = NOISE_BOUNDS,
     prior: str = DEFAULT_PRIOR,
+    f_lo: float = 0.0,
+    f_span: float = 1.0,
+    lf_scale: tuple[float, float] = (0.0, 1.0),
 ) -> SingleTaskGP:
-    """HF GP on [x, f̃] with k_ρ(x)·k_f(f̃) + k_δ(x); unfitted."""
+    """HF GP on [x, f̃] with k_ρ(x)·k_f(f̃) + k_δ(x) (+ the AR1 part for "auto"); unfitted.
+
+    ``f_lo``, ``f_span``: f̃ = (f − f_lo) / f_span; ``lf_scale``: the LF data's (centre, scale),
+    which standardise the HF outputs for ``prior="auto"`` (as in AR1's recursive fit: 1-3 HF
+    points cannot set a scale, and δ's variance prior is relative to it).
+    """
     d = X_aug.shape[-1] - 1
     x_dims = tuple(range(d))
     if check_prior(prior) == "paper":
@@ -141,19 +208,33 @@ def build_hf_gp(
     ard = prior == "paper" or X_aug.shape[0] >= ARD_MIN_POINTS_PER_DIM * d
     k_rho = matern_ard(d, active_dims=x_dims, lengthscale_prior=rho_ls, ard=ard)
     k_rho_f = scaled(k_rho * matern_ard(1, active_dims=(d,), lengthscale_prior=f_ls))
-    k_delta = scaled(matern_ard(d, active_dims=x_dims, lengthscale_prior=delta_ls, ard=ard), 0.1)
+    delta_max = None if prior == "paper" else math.sqrt(d)
+    delta_x = matern_ard(
+        d, active_dims=x_dims, lengthscale_prior=delta_ls, ard=ard, max_lengthscale=delta_max
+    )
     likelihood = GaussianLikelihood(noise_constraint=noise_interval(noise_bounds)).to(X_aug)
+    if prior == "paper":  # constant mean, the HF data's own scale
+        covar, mean, outcome = k_rho_f + scaled(delta_x, 0.1), None, Standardize(m=1)
+    else:
+        var_a, var_b = DELTA_VARIANCE_PRIOR
+        k_delta = scaled(delta_x, (var_a - 1.0) / var_b, GammaPrior(var_a, var_b))
+        centre, scale = lf_scale
+        trend = LFTrend(f_span / scale, (f_lo - centre) / scale)
+        rho_m, rho_s = HF_RHO_PRIOR
+        covar = k_rho_f + k_delta + TrendKernel(trend, rho_s, OFFSET_STD)
+        mean, outcome = TrendMean(trend, rho_m), FixedStandardize(*lf_scale)
     return SingleTaskGP(
         X_aug,
         Y,
         likelihood=likelihood,
-        covar_module=k_rho_f + k_delta,
-        outcome_transform=Standardize(m=1),
+        covar_module=covar,
+        mean_module=mean,
+        outcome_transform=outcome,
     )
 
 
 def _perturb(hf: SingleTaskGP, gen: torch.Generator) -> None:
-    k_rho_f, k_delta = hf.covar_module.kernels
+    k_rho_f, k_delta = hf.covar_module.kernels[:2]
     for k in (*k_rho_f.base_kernel.kernels, k_delta.base_kernel):
         sample_lengthscales(k, gen)
 
@@ -183,7 +264,11 @@ def fit_nargp(
     with torch.no_grad():
         f_hf = lf.posterior(Xh).mean
     X_aug = torch.cat([Xh, (f_hf - f_lo) / f_span], -1)
-    hf = build_hf_gp(X_aug, Yh, noise_bounds=noise_bounds, prior=prior)
+    lf_scale = (float(lf.outcome_transform.means), float(lf.outcome_transform.stdvs))
+    hf = build_hf_gp(
+        X_aug, Yh, noise_bounds=noise_bounds, prior=prior, f_lo=f_lo, f_span=f_span,
+        lf_scale=lf_scale,
+    )
     fit_with_restarts(hf, lambda g: _perturb(hf, g), restarts=restarts, seed=seed, maxiter=maxiter)
     z = NormalQMCEngine(d=1, seed=0 if seed is None else int(seed)).draw(n_mc).squeeze(-1)
     model = NARGP(lf, hf, f_lo, f_span, z)
