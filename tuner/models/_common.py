@@ -13,6 +13,9 @@ Two prior sets (``prior=`` of every fit function, and of ``fit_model``):
   (8-D) (bench/emukit_compare.py, RMSE ratio, median of 5 designs) it took AR1 / NARGP / SFGP on
   Borehole from 6.6 / 5.0 / 2.1 (paper) to 0.99 / 0.79 / 1.6, on Park from 1.24 / 4.7 / 1.25 to
   0.82 / 2.2 / 1.04; on Currin AR1 is worse (1.08 → 1.33; NARGP 1.21 → 1.18, SFGP 1.23 → 1.09).
+  Not moved towards Emukit's unregularised fit: shifting the location by +2 or +3 brings SFGP to
+  parity with Emukit (~1.0) but made SFGP-BO worse on the tuning problem (study1, 10 trials:
+  regret after 10 laps 0.051 → 0.058 / 0.061, failed proposals 43 → 69 / 74).
 - ``"paper"``: Gamma(3, 6) on every lengthscale (shape 3, rate 6: mean 0.5, mode 1/3 on the [0,1]
   inputs), as the paper states for its 6-D θ; with it AR1 is the paper's joint fit (see ar1.py).
 

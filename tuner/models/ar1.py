@@ -27,7 +27,10 @@ Outputs are standardised with the LF data's mean and scale, for both fidelities 
 - Priors (LF-standardised scale): ρ ~ N(1, 0.5²); δ's variance ~ Gamma(3, 6); δ's lengthscales the
   dimension-scaled prior. On the study LF sets with 2–3 random nominal laps (often failures at the
   same cost) this kept ρ ≥ 0.03 and σ ≥ 0.34 LF std in all 18 fits; with N(1, 1) and Gamma(2, 4)
-  2 of 18 flipped sign and 3 collapsed to σ ≈ 0.06.
+  2 of 18 flipped sign and 3 collapsed to σ ≈ 0.06. The prior keeps δ's variance at 0.2–0.4 on
+  Currin, where Emukit's ML finds 0.0008 and so reads its 5 HF points almost as LF data; a
+  weaker Gamma(2, 20) took the RMSE ratio to Emukit there from 1.33 to 1.19 but study3's regret
+  after 10 laps from 0.027 to 0.032 (study1 0.036 → 0.038, study2 0.033 → 0.034; 10 trials).
 
 ``"paper"`` — the paper's settings: all hyperparameters (both kernels, ρ, per-fidelity constant
 means and noises) trained jointly by the marginal likelihood, Gamma(3, 6) on the LF and δ
