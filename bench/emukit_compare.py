@@ -59,13 +59,16 @@ def rmse(pred: np.ndarray, y: np.ndarray) -> float:
     return float(np.sqrt(np.mean((np.ravel(pred) - np.ravel(y)) ** 2)))
 
 
-def emukit_rmse(fn, X_lf, X_hf, X_test, standardise: bool = False) -> dict[str, float]:
+def emukit_rmse(fn, X_lf, X_hf, X_test, seed: int, standardise: bool = False) -> dict[str, float]:
     """RMSE of Emukit's AR1 and NARGP and of a GPy HF-only GP on one design.
 
     ``standardise``: fit on standardised outputs, as the tuner's models do (the multi-fidelity
     models with the LF data's mean and std for both fidelities, the HF-only GP with the HF
     data's), and map the predictions back — the control that says how much of Emukit's edge
-    comes from fitting zero-mean GPs to the raw outputs (``--controls``).
+    comes from fitting zero-mean GPs to the raw outputs (``--controls``). GPy draws its restarts
+    from numpy's global generator, so it is seeded with the design's ``seed`` (unseeded, two runs
+    of the controls differed by up to 0.02 in a median ratio). The cached raw results in
+    ``emukit_rmse.json`` predate the seeding.
     """
     import GPy
     from emukit.model_wrappers.gpy_model_wrappers import GPyMultiOutputWrapper
@@ -80,19 +83,21 @@ def emukit_rmse(fn, X_lf, X_hf, X_test, standardise: bool = False) -> dict[str, 
         make_non_linear_kernels,
     )
 
+    np.random.seed(seed)
     d = fn.d
     Y_lf, Y_hf, y_test = fn.low(X_lf)[:, None], fn.high(X_hf)[:, None], fn.high(X_test)
     mf_c, mf_s = (float(Y_lf.mean()), float(Y_lf.std())) if standardise else (0.0, 1.0)
     hf_c, hf_s = (float(Y_hf.mean()), float(Y_hf.std())) if standardise else (0.0, 1.0)
-    Y_lf, Y_hf = (Y_lf - mf_c) / mf_s, (Y_hf - mf_c) / mf_s
-    X, Y = convert_xy_lists_to_arrays([X_lf, X_hf], [Y_lf, Y_hf])
+    Yl_mf, Yh_mf = (Y_lf - mf_c) / mf_s, (Y_hf - mf_c) / mf_s  # AR1 / NARGP: one scale
+    Yh_own = (Y_hf - hf_c) / hf_s  # the HF-only GP
+    X, Y = convert_xy_lists_to_arrays([X_lf, X_hf], [Yl_mf, Yh_mf])
     X_test_hf = convert_x_list_to_array([X_test, X_test])[len(X_test):]
     out = {}
 
     kernel = LinearMultiFidelityKernel([GPy.kern.Matern52(d, ARD=True), GPy.kern.Matern52(d, ARD=True)])
     ar1 = GPyLinearMultiFidelityModel(X, Y, kernel, n_fidelities=2)
-    ar1.mixed_noise.Gaussian_noise.fix(NOISE * float(Y_lf.var()))
-    ar1.mixed_noise.Gaussian_noise_1.fix(NOISE * float(Y_hf.var()))
+    ar1.mixed_noise.Gaussian_noise.fix(NOISE * float(Yl_mf.var()))
+    ar1.mixed_noise.Gaussian_noise_1.fix(NOISE * float(Yh_mf.var()))
     wrapped = GPyMultiOutputWrapper(ar1, 2, n_optimization_restarts=5, verbose_optimization=False)
     wrapped.optimize()
     out["ar1"] = rmse(wrapped.predict(X_test_hf)[0] * mf_s + mf_c, y_test)
@@ -100,14 +105,13 @@ def emukit_rmse(fn, X_lf, X_hf, X_test, standardise: bool = False) -> dict[str, 
     kernels = make_non_linear_kernels(GPy.kern.Matern52, 2, d)
     nargp = NonLinearMultiFidelityModel(X, Y, n_fidelities=2, kernels=kernels, verbose=False,
                                         optimization_restarts=5)
-    for m, y in zip(nargp.models, (Y_lf, Y_hf)):
+    for m, y in zip(nargp.models, (Yl_mf, Yh_mf)):
         m.Gaussian_noise.variance.fix(NOISE * float(y.var()))
     nargp.optimize()
     out["nargp"] = rmse(nargp.predict(X_test_hf)[0] * mf_s + mf_c, y_test)
 
-    Y_own = (Y_hf * mf_s + mf_c - hf_c) / hf_s
-    gp = GPy.models.GPRegression(X_hf, Y_own, GPy.kern.Matern52(d, ARD=True))
-    gp.Gaussian_noise.variance.fix(NOISE * float(Y_own.var()))
+    gp = GPy.models.GPRegression(X_hf, Yh_own, GPy.kern.Matern52(d, ARD=True))
+    gp.Gaussian_noise.variance.fix(NOISE * float(Yh_own.var()))
     gp.optimize_restarts(5, verbose=False, robust=True)  # a failed restart (not PD) is skipped
     out["sfgp"] = rmse(gp.predict(X_test)[0] * hf_s + hf_c, y_test)
     return out
@@ -153,8 +157,9 @@ def main() -> int:
     ap.add_argument("--opts", default="{}", help="JSON dict of fit_model options, e.g. '{\"prior\": \"paper\"}'")
     ap.add_argument("--cases", default=",".join(CASES), help="comma-separated functions")
     ap.add_argument("--designs", default=DEFAULT_DESIGNS,
-                    help="design seeds, 'a-b' or comma-separated (default %(default)s; the models' "
-                    "defaults were chosen on 0-4, so 5-9 are a held-out check)")
+                    help="design seeds, 'a-b' or comma-separated (default %(default)s; AR1's and SFGP's "
+                    "defaults were chosen on 0-4, so 5-9 are a held-out check for them; NARGP's "
+                    "were chosen looking at both)")
     ap.add_argument("--out", default=str(HERE / "results" / "emukit_compare.json"))
     args = ap.parse_args()
     designs = _design_seeds(args.designs)
@@ -182,7 +187,7 @@ def main() -> int:
             if key not in cache:
                 if args.tuner_only:
                     raise SystemExit(f"no cached Emukit result for {key}: run without --tuner-only")
-                cache[key] = emukit_rmse(fn, X_lf, X_hf, X_test)
+                cache[key] = emukit_rmse(fn, X_lf, X_hf, X_test, s)
                 cache_path.write_text(json.dumps(cache, indent=1) + "\n")
             if args.emukit_only:
                 continue
@@ -193,9 +198,8 @@ def main() -> int:
                                "tuner_seconds": time.perf_counter() - t0})
         if args.emukit_only:
             continue
-        med = {m: statistics.median(r["ratio"][m] for r in per_design) for m in MODELS}
+        med = median_ratios(name, per_design)
         rows[name] = {"n_lf": n_lf, "n_hf": n_hf, "median_ratio": med, "designs": per_design}
-        print(f"{name:9s} " + "  ".join(f"{m} {med[m]:.3f}" for m in MODELS), flush=True)
     if args.emukit_only:
         return 0
     result = {
@@ -214,6 +218,13 @@ def main() -> int:
     return 0
 
 
+def median_ratios(name: str, per_design: list[dict]) -> dict[str, float]:
+    """Each model's median ratio over the designs, printed as one line."""
+    med = {m: statistics.median(r["ratio"][m] for r in per_design) for m in MODELS}
+    print(f"{name:9s} " + "  ".join(f"{m} {med[m]:.3f}" for m in MODELS), flush=True)
+    return med
+
+
 def run_controls(designs: list[int], cases: list[str], cache_path: Path) -> int:
     """Ratio of Emukit's RMSE on standardised outputs to its RMSE on the raw ones, per model."""
     from tuner.testfunctions import TEST_FUNCTIONS
@@ -226,13 +237,11 @@ def run_controls(designs: list[int], cases: list[str], cache_path: Path) -> int:
         per_design = []
         for s in designs:
             X_lf, X_hf = design(fn, n_lf, n_hf, s)
-            std = emukit_rmse(fn, X_lf, X_hf, X_test, standardise=True)
+            std = emukit_rmse(fn, X_lf, X_hf, X_test, s, standardise=True)
             raw = cache[f"{name}/{s}"]
             per_design.append({"design": s, "standardised": std,
                                "ratio": {m: std[m] / raw[m] for m in MODELS}})
-        med = {m: statistics.median(r["ratio"][m] for r in per_design) for m in MODELS}
-        rows[name] = {"median_ratio": med, "designs": per_design}
-        print(f"{name:9s} " + "  ".join(f"{m} {med[m]:.3f}" for m in MODELS), flush=True)
+        rows[name] = {"median_ratio": median_ratios(name, per_design), "designs": per_design}
     result = {
         "what": "Emukit's models fitted to standardised outputs (AR1/NARGP: the LF data's mean and "
                 "std for both fidelities; HF-only GP: the HF data's), RMSE ratio to the same "
