@@ -157,9 +157,9 @@ def main() -> int:
     ap.add_argument("--opts", default="{}", help="JSON dict of fit_model options, e.g. '{\"prior\": \"paper\"}'")
     ap.add_argument("--cases", default=",".join(CASES), help="comma-separated functions")
     ap.add_argument("--designs", default=DEFAULT_DESIGNS,
-                    help="design seeds, 'a-b' or comma-separated (default %(default)s; AR1's and SFGP's "
-                    "defaults were chosen on 0-4, so 5-9 are a held-out check for them; NARGP's "
-                    "were chosen looking at both)")
+                    help="design seeds, 'a-b' or comma-separated (default %(default)s; SFGP's defaults "
+                    "were chosen on 0-4, NARGP's and AR1's refinement looking at 0-9; 10-19 were "
+                    "first run after those choices)")
     ap.add_argument("--out", default=str(HERE / "results" / "emukit_compare.json"))
     args = ap.parse_args()
     designs = _design_seeds(args.designs)

@@ -166,6 +166,40 @@ def test_noise_variance_stays_in_its_configurable_box() -> None:
     assert noise.shape == (2,) and np.all((noise >= 1e-5) & (noise <= 2e-4))
 
 
+def test_ar1_refines_jointly_when_the_lf_set_is_too_small_to_stand_alone(monkeypatch) -> None:
+    # Currin, 12 LF / 5 HF points in 2-D: fewer than 10·d LF points, so the LF GP fitted alone
+    # is poorly determined and the HF points must help shape it (a joint MAP refinement).
+    from tuner.models import ar1
+
+    X_test = np.random.default_rng([1000, 2]).random((1000, 2))
+    y_test = CURRIN.high(X_test)
+
+    def rmse(seed: int) -> tuple[float, bool]:
+        rng = np.random.default_rng([seed, 2, 12])  # bench/emukit_compare.py's designs
+        X_lf, X_hf = rng.random((12, 2)), rng.random((5, 2))
+        model = fit_model("ar1", X_lf, CURRIN.low(X_lf), X_hf, CURRIN.high(X_hf), seed=0)
+        with torch.no_grad():
+            pred = model.posterior(torch.tensor(X_test)).mean.squeeze(-1).numpy()
+        return float(np.sqrt(np.mean((pred - y_test) ** 2))), model.refined
+
+    seeds = range(10, 15)  # designs first run after the refinement was chosen (on 0-9)
+    refined = [rmse(s) for s in seeds]
+    monkeypatch.setattr(ar1, "MIN_LF_PER_DIM", 0)  # the recursive fit alone
+    alone = [rmse(s) for s in seeds]
+    assert all(r for _, r in refined) and not any(r for _, r in alone)
+    assert all(a <= 1.02 * b for (a, _), (b, _) in zip(refined, alone)), (refined, alone)
+    assert sum(a for a, _ in refined) <= 0.9 * sum(b for b, _ in alone), (refined, alone)
+
+
+def test_ar1_keeps_the_recursive_fit_when_the_lf_set_is_large() -> None:
+    # The study LF sets (88 points in 6-D) are past 10·d: the fit stays Le Gratiet's recursive
+    # one, as fast as before and with no priors on the joint model.
+    X_lf = qmc.Sobol(6, scramble=True, seed=0).random(64)
+    X_hf = np.random.default_rng(1).random((4, 6))
+    model = fit_model("ar1", X_lf, _lf_cost(X_lf), X_hf, _lf_cost(X_hf), seed=0)
+    assert not model.refined and _prior_types(model) == set()
+
+
 # ------------------------------------------------------------------ few HF points (issue 12)
 
 
@@ -220,12 +254,14 @@ def test_nargp_with_few_hf_points_keeps_the_lf_structure(scale: float, n_hf: int
         assert sd >= 0.1 * scale * lf_spread, (rep, sd, scale * lf_spread)
 
 
-def _prior_types(model: torch.nn.Module) -> set[str]:
+def _prior_types(model: torch.nn.Module, on: str = "") -> set[str]:
+    """Types of the priors whose name contains ``on`` (all priors by default)."""
     return {
         type(p).__name__
         for sub in model.modules()
         if hasattr(sub, "named_priors")
-        for _, _, p, _, _ in sub.named_priors()
+        for name, _, p, _, _ in sub.named_priors()
+        if on in name
     }
 
 
@@ -237,7 +273,8 @@ def test_the_papers_settings_stay_selectable(kind: str) -> None:
     paper = fit_model(kind, X_lf, Y_lf, X_hf, Y_hf, seed=0, prior="paper")
     assert "GammaPrior" in _prior_types(paper) and "LogNormalPrior" not in _prior_types(paper)
     auto = fit_model(kind, X_lf, Y_lf, X_hf, Y_hf, seed=0)
-    assert "GammaPrior" not in _prior_types(auto) or kind == "nargp"
+    # "auto" never puts the paper's Gamma on a lengthscale (its δ variance may carry a Gamma)
+    assert "GammaPrior" not in _prior_types(auto, "lengthscale")
     if kind == "ar1":  # the default is the recursive fit, the paper's the joint one
         assert hasattr(auto, "hf_fit") and not hasattr(paper, "hf_fit")
     else:

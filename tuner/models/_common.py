@@ -12,10 +12,13 @@ Two prior sets (``prior=`` of every fit function, and of ``fit_model``):
   typical distance between points does. Against Emukit on Currin (2-D), Park (4-D) and Borehole
   (8-D) (bench/emukit_compare.py, RMSE ratio, median of 5 designs) it took AR1 / NARGP / SFGP on
   Borehole from 6.6 / 5.0 / 2.1 (paper) to 0.99 / 0.79 / 1.6, on Park from 1.24 / 4.7 / 1.25 to
-  0.82 / 2.2 / 1.04; on Currin AR1 is worse (1.08 → 1.33; NARGP 1.21 → 1.18, SFGP 1.23 → 1.09).
+  0.82 / 2.2 / 1.04; on Currin AR1 is worse (1.08 → 1.33, before its joint refinement below 10·d LF points; NARGP 1.21 → 1.18, SFGP 1.23 → 1.09).
   Not moved towards Emukit's unregularised fit: shifting the location by +2 or +3 brings SFGP to
   parity with Emukit (~1.0) but made SFGP-BO worse on the tuning problem (study1, 10 trials:
-  regret after 10 laps 0.051 → 0.058 / 0.061, failed proposals 43 → 69 / 74).
+  regret after 10 laps 0.051 → 0.058 / 0.061, failed proposals 43 → 69 / 74). Choosing per fit
+  between the location and +3 by leave-one-out predictive density gave parity too (0.995 / 0.997 /
+  1.001) and the same cost: it chose +3 in 81 of study1's 170 SFGP-BO fits, and failed proposals
+  went 43 → 70 (regret after 5 / 10 laps 0.064 → 0.071, 0.051 → 0.052).
 - ``"paper"``: Gamma(3, 6) on every lengthscale (shape 3, rate 6: mean 0.5, mode 1/3 on the [0,1]
   inputs), as the paper states for its 6-D θ; with it AR1 is the paper's joint fit (see ar1.py).
 
@@ -224,13 +227,21 @@ def fit_with_restarts(
         raise RuntimeError("GP hyperparameter fit failed from every start (degenerate data?)")
     model.load_state_dict(best_state)
     if n_starts > 1:
-        polished = _run_lbfgs(mll, maxiter)
-        if polished <= best_loss:
-            best_loss = polished
-        else:  # polishing failed numerically: keep the screened optimum
-            model.load_state_dict(best_state)
+        best_loss = refine_map(mll, best_loss, maxiter)
     model.eval()
     return best_loss
+
+
+def refine_map(mll: ExactMarginalLogLikelihood, loss: float, maxiter: int = DEFAULT_MAXITER) -> float:
+    """L-BFGS-B from the model's current hyperparameters; kept only if it lowers ``loss`` (the
+    current -log evidence per point, priors included), else the model is put back. Returns the
+    loss the model now has. The model is left in train mode."""
+    state = copy.deepcopy(mll.model.state_dict())
+    refined = _run_lbfgs(mll, maxiter)
+    if refined <= loss:
+        return refined
+    mll.model.load_state_dict(state)  # failed numerically or went uphill: keep what we had
+    return loss
 
 
 def _run_lbfgs(mll: ExactMarginalLogLikelihood, maxiter: int) -> float:

@@ -13,11 +13,19 @@ one; two ways of fitting the hyperparameters (``prior=``):
 2. ρ, δ (variance, lengthscales) and the HF noise on the HF data given the LF posterior at the HF
    points — y_H ~ N(ρ·μ_L + β, ρ²·Σ_L + k_δ + σ²) — with β (δ's mean) integrated out under a flat
    prior (restricted likelihood). Matrices are n_HF × n_HF, so a handful of restarts is cheap.
-   Measured and not used: a third step, a joint MAP polish of all hyperparameters (the LF
-   kernel's too) from 5 HF points on. It took the RMSE ratio to Emukit on Currin from 1.33 to
-   1.05 (1.46 → 1.03 on five held-out designs; step 1 sees 12 LF points alone and biases ρ low),
-   but on the study LF sets the regret after 10 laps went 0.036 → 0.043, 0.035 → 0.033,
-   0.026 → 0.024 (5 trials) and the fit took 0.3–0.5 s longer (issue 12's closing note).
+3. Only with fewer than 10·d LF points (``MIN_LF_PER_DIM``; the 10·d rule of computer
+   experiments), where step 1 sees too few points to fix the LF kernel: one joint MAP refinement
+   of all hyperparameters from steps 1–2, over LF + HF, with the same priors (dimension-scaled
+   lengthscales on both kernels, ρ ~ N(1, 0.5²), δ's variance Gamma(3, 6)); kept only if it
+   raises the posterior. Against Emukit (RMSE ratio, median) it took Currin (12 LF in 2-D) from
+   1.33 / 1.46 / 1.37 to 1.18 / 1.18 / 1.18 on designs 0–4 / 5–9 / 10–19, Borehole (60 in 8-D)
+   from 0.99 / 1.02 / 1.31 to 0.96 / 0.83 / 1.21; Park unchanged. The study LF sets (88 points in
+   6-D) are past the threshold: the tuning problem keeps steps 1–2 alone, which a refinement of
+   every fit would cost 0.3–0.5 s per proposal and, on study1, regret (0.036 → 0.043 after 10
+   laps, 5 trials). Without δ's variance prior the refinement reached 1.04 on Currin, but 1–5
+   HF points (equal costs included) then collapsed or flipped the HF posterior in 28 of 48
+   probe fits on 32 LF points in 6-D; with it 6 of 48, as without the refinement (all six: five
+   HF points at one cost, data that do contradict the LF map).
 Outputs are standardised with the LF data's mean and scale, for both fidelities (one transform:
 ρ keeps its meaning in original units). Why each piece (measured, issue 12):
 - The joint fit with a free HF constant collapsed with 1–3 HF points: c_H absorbs the data, then
@@ -58,6 +66,7 @@ from gpytorch.kernels import Kernel
 from gpytorch.likelihoods import _GaussianLikelihoodBase
 from gpytorch.likelihoods.noise_models import Noise
 from gpytorch.means import Mean
+from gpytorch.mlls import ExactMarginalLogLikelihood
 from gpytorch.priors import GammaPrior, LogNormalPrior, NormalPrior, Prior
 from linear_operator.operators import DiagLinearOperator
 from torch import Tensor
@@ -78,8 +87,10 @@ from tuner.models._common import (
     check_prior,
     dim_scaled_loc,
     fit_with_restarts,
+    negative_mll,
     noise_interval,
     prior_mode,
+    refine_map,
     sample_gamma,
 )
 from tuner.models.sfgp import fit_sfgp_cached
@@ -90,6 +101,9 @@ RHO_PRIOR = (1.0, 1.0)  # Normal(mean, std)
 DELTA_LOC_SHIFT = 0.0  # δ's lengthscale prior: the dimension-scaled one, shifted by this (log)
 HF_RANDOM_STARTS = 2
 JITTER = 1e-8
+# Below this many LF points per input the LF GP alone is poorly determined (the 10·d rule for
+# computer experiments, Loeppky, Sacks & Welch 2009), so the recursive fit is refined jointly.
+MIN_LF_PER_DIM = 10
 
 
 class AR1Kernel(Kernel):
@@ -106,22 +120,31 @@ class AR1Kernel(Kernel):
         self,
         d: int,
         rho_prior: tuple[float, float] | None = RHO_PRIOR,
-        lengthscale_prior: tuple[float, float] | None = LENGTHSCALE_PRIOR,
+        lengthscale_prior: tuple[float, float] | Prior | None = LENGTHSCALE_PRIOR,
+        delta_variance_prior: tuple[float, float] | None = None,
     ) -> None:
+        """Priors are for joint fits (None: none); ``lengthscale_prior`` (a Gamma (shape, rate)
+        pair or a prior) covers both kernels' lengthscales, ``delta_variance_prior`` is a Gamma
+        on δ's signal variance."""
         super().__init__()
         a, b = LENGTHSCALE_PRIOR
         zeros = torch.zeros(2, d, dtype=DTYPE)
         self.register_parameter("raw_lengthscales", torch.nn.Parameter(zeros))
         self.register_constraint("raw_lengthscales", Positive())
-        if lengthscale_prior is not None:  # the joint ("paper") fit's priors
+        if lengthscale_prior is not None:
             self.register_prior(
                 "lengthscale_prior",
-                GammaPrior(*lengthscale_prior),
+                GammaPrior(*lengthscale_prior) if isinstance(lengthscale_prior, tuple)
+                else lengthscale_prior,
                 lambda m: m.lengthscales,
                 lambda m, v: m._set("lengthscales", v),
             )
         self.register_parameter("raw_outputscales", torch.nn.Parameter(zeros[:, 0].clone()))
         self.register_constraint("raw_outputscales", Positive())
+        if delta_variance_prior is not None:
+            self.register_prior(
+                "delta_variance_prior", GammaPrior(*delta_variance_prior), lambda m: m.outputscales[1]
+            )
         self.register_parameter("rho", torch.nn.Parameter(torch.tensor(1.0, dtype=DTYPE)))
         if rho_prior is not None:
             self.register_prior("rho_prior", NormalPrior(*rho_prior), lambda m: m.rho)
@@ -224,8 +247,9 @@ class AR1GP(SingleTaskGP):
         *,
         noise_bounds: tuple[float, float] = NOISE_BOUNDS,
         standardize: tuple[float, float] | None = None,
-        lengthscale_prior: tuple[float, float] | None = LENGTHSCALE_PRIOR,
+        lengthscale_prior: tuple[float, float] | Prior | None = LENGTHSCALE_PRIOR,
         rho_prior: tuple[float, float] | None = RHO_PRIOR,
+        delta_variance_prior: tuple[float, float] | None = None,
     ) -> None:
         d = X_lf.shape[-1] if X_lf.shape[0] else X_hf.shape[-1]
         X = torch.cat([_with_fidelity(X_lf, 0.0), _with_fidelity(X_hf, 1.0)], dim=0)
@@ -238,7 +262,8 @@ class AR1GP(SingleTaskGP):
             X,
             Y,
             likelihood=likelihood,
-            covar_module=AR1Kernel(d, rho_prior=rho_prior, lengthscale_prior=lengthscale_prior),
+            covar_module=AR1Kernel(d, rho_prior=rho_prior, lengthscale_prior=lengthscale_prior,
+                                   delta_variance_prior=delta_variance_prior),
             mean_module=FidelityConstantMean(),
             outcome_transform=transform,
         )
@@ -333,15 +358,17 @@ def _fit_recursive(
     y = (Yh.squeeze(-1) - centre) / scale
     hf = _fit_hf_stage(Xh, y, mu, cov, d, seed=seed, noise_bounds=noise_bounds, maxiter=maxiter)
 
-    model = AR1GP(
+    refine = Xl.shape[0] < MIN_LF_PER_DIM * d
+    model = AR1GP(  # the recursive fit's priors, on the joint model only where it is refined
         Xl,
         Yl,
         Xh,
         Yh,
         noise_bounds=noise_bounds,
         standardize=(centre, scale),
-        lengthscale_prior=None,
-        rho_prior=None,
+        lengthscale_prior=LogNormalPrior(dim_scaled_loc(d), DIM_SCALED_SCALE) if refine else None,
+        rho_prior=HF_RHO_PRIOR if refine else None,
+        delta_variance_prior=DELTA_VARIANCE_PRIOR if refine else None,
     )
     k = model.covar_module
     base = lf.covar_module.base_kernel
@@ -354,6 +381,10 @@ def _fit_recursive(
     c_lf = float(lf.mean_module.constant.detach())
     model.mean_module.constants.data = torch.tensor([c_lf, hf["rho"] * c_lf + hf["beta"]], dtype=DTYPE)
     model.hf_fit = hf  # what the HF stage found (ρ, δ scale, β, restricted likelihood)
+    model.refined = refine
+    if refine:
+        mll = ExactMarginalLogLikelihood(model.likelihood, model)
+        refine_map(mll, negative_mll(mll), maxiter)
     model.eval()
     return model
 
