@@ -58,3 +58,23 @@ def test_bad_numbers_exit_2_with_one_line(capsys, argv, fragment):
 def test_help_still_exits_0(capsys):
     assert main(["bench", "sim-speed", "--help"]) == 0
     assert "--batch" in capsys.readouterr().out
+
+
+def test_regret_records_the_command_that_reproduces_it():
+    # A result file must say how to get it again: another seed's or study's run that recorded
+    # plain "hil-tune bench regret" would be mistaken for the committed Fig. 6.
+    import shlex
+
+    from hil_bridge.cli import build_parser
+    from hil_bridge.commands.bench.regret import _command
+
+    parser = build_parser()
+    argv = ["bench", "regret", "--studies", "study3", "--methods", "ar1,sfgp", "--seed", "1",
+            "--trials", "3", "--n-hf", "8", "--prior", "paper"]
+    args = parser.parse_args(argv)
+    command = _command(args, ["study3"], ["ar1", "sfgp"])
+    again = parser.parse_args(shlex.split(command)[1:])
+    assert {k: v for k, v in vars(again).items() if k != "func"} == {
+        k: v for k, v in vars(args).items() if k != "func"}
+    defaults = parser.parse_args(["bench", "regret"])
+    assert _command(defaults, ["study1", "study2", "study3"], ["ar1"]) == "hil-tune bench regret"

@@ -18,6 +18,7 @@ from hil_bridge.errors import UserError
 FIG6 = ("study1", "study2", "study3")
 FIG7 = ("D+1%", "D+5%", "D+10%")
 FIG6_METHODS, FIG7_METHODS = "ar1,nargp,sfgp,ar1_fa", "ar1,sfgp"
+DEFAULTS = {"trials": 10, "n_init": 2, "n_hf": 20, "seed": 0}
 
 
 def register(bsub: argparse._SubParsersAction) -> None:
@@ -31,10 +32,14 @@ def register(bsub: argparse._SubParsersAction) -> None:
     reg.add_argument("--studies", help="comma-separated LF scenarios (default: study1-3)")
     reg.add_argument("--methods", default=None,
                      help=f"comma-separated methods (default {FIG6_METHODS}; --fig7: {FIG7_METHODS})")
-    reg.add_argument("--trials", type=int_at_least(1), default=10, help="trials per method (default 10)")
-    reg.add_argument("--n-init", type=int_at_least(1), default=2, help="random initial HF points per trial")
-    reg.add_argument("--n-hf", type=int_at_least(1), default=20, help="HF evaluations per trial")
-    reg.add_argument("--seed", type=int_at_least(0), default=0)
+    reg.add_argument("--trials", type=int_at_least(1), default=DEFAULTS["trials"],
+                     help="trials per method (default %(default)s)")
+    reg.add_argument("--n-init", type=int_at_least(1), default=DEFAULTS["n_init"],
+                     help="random initial HF points per trial (default %(default)s)")
+    reg.add_argument("--n-hf", type=int_at_least(1), default=DEFAULTS["n_hf"],
+                     help="HF evaluations per trial (default %(default)s)")
+    reg.add_argument("--seed", type=int_at_least(0), default=DEFAULTS["seed"],
+                     help="seed of stage 1 (the LF sets) and of the trials (default %(default)s)")
     reg.add_argument("--prior", choices=("auto", "paper"), default="auto",
                      help="the models' prior set: auto (default) or the paper's exact settings")
     reg.add_argument("--replot", action="store_true",
@@ -74,6 +79,21 @@ def _names(text: str, what: str) -> list[str]:
     if not names:
         raise UserError(f"{what}: give at least one name")
     return names
+
+
+def _command(args: argparse.Namespace, studies: list[str], methods: list[str]) -> str:
+    """The command line that gives this result: every option that is not at its default."""
+    parts = ["hil-tune bench regret"] + (["--fig7"] if args.fig7 else [])
+    if args.studies is not None:
+        parts.append(f"--studies {','.join(studies)}")
+    if args.methods is not None:
+        parts.append(f"--methods {','.join(methods)}")
+    for name, default in DEFAULTS.items():
+        if getattr(args, name) != default:
+            parts.append(f"--{name.replace('_', '-')} {getattr(args, name)}")
+    if args.prior == "paper":
+        parts.append("--prior paper")
+    return " ".join(parts)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -133,9 +153,7 @@ def run(args: argparse.Namespace) -> int:
     meta = {"j_star_nominal": j_star, "proposal_seconds_median": timing, "trials": args.trials,
             "n_init": args.n_init, "n_hf": args.n_hf, "seed": args.seed, "prior": args.prior,
             "summary": {s: summarise(r) for s, r in result.items()},
-            "command": "hil-tune bench regret" + (" --fig7" if args.fig7 else "")
-            + (f" --methods {','.join(methods)}" if args.methods is not None else "")
-            + (" --prior paper" if args.prior == "paper" else "")}
+            "command": _command(args, studies, methods)}
     meta["failed_proposals_total"] = {s: {m: int(sum(v)) for m, v in f.items()}
                                       for s, f in failures.items()}
     pngs = plot_regret_pngs(result, out)
