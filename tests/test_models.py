@@ -209,11 +209,12 @@ def _lf_cost(X: np.ndarray) -> np.ndarray:
     return 0.1 + ((X - 0.35) ** 2 * w).sum(-1) + 0.05 * np.sin(5.0 * X[:, 0] + 3.0 * X[:, 2])
 
 
+@pytest.mark.parametrize("n_lf", [64, 32])  # 32 < 10·d: the joint refinement runs too
 @pytest.mark.parametrize("scale", [0.6, 1.8])
 @pytest.mark.parametrize("n_hf", [1, 2, 3])
-def test_ar1_with_few_hf_points_keeps_the_lf_structure(scale: float, n_hf: int) -> None:
+def test_ar1_with_few_hf_points_keeps_the_lf_structure(scale: float, n_hf: int, n_lf: int) -> None:
     # HF = a·LF + a small bias: a handful of HF points must not flatten or flip the LF map.
-    X_lf = qmc.Sobol(6, scramble=True, seed=0).random(64)
+    X_lf = qmc.Sobol(6, scramble=True, seed=0).random(n_lf)
     bias = lambda X: 0.02 + 0.01 * X[:, 1]
     X_test = np.random.default_rng(9).random((400, 6))
     lf_spread = _lf_cost(X_test).std()

@@ -17,8 +17,9 @@ Two prior sets (``prior=`` of every fit function, and of ``fit_model``):
   parity with Emukit (~1.0) but made SFGP-BO worse on the tuning problem (study1, 10 trials:
   regret after 10 laps 0.051 → 0.058 / 0.061, failed proposals 43 → 69 / 74). Choosing per fit
   between the location and +3 by leave-one-out predictive density gave parity too (0.995 / 0.997 /
-  1.001) and the same cost: it chose +3 in 81 of study1's 170 SFGP-BO fits, and failed proposals
-  went 43 → 70 (regret after 5 / 10 laps 0.064 → 0.071, 0.051 → 0.052).
+  1.001; on designs 10–19 1.00 / 0.96 / 0.94, where this prior gives 0.98 / 1.66 / 1.38) and the
+  same cost: it chose +3 in 81 of study1's 170 SFGP-BO fits, and failed proposals went 43 → 70
+  (regret after 5 / 10 / 20 laps 0.064 → 0.071, 0.051 → 0.052, 0.037 → 0.038).
 - ``"paper"``: Gamma(3, 6) on every lengthscale (shape 3, rate 6: mean 0.5, mode 1/3 on the [0,1]
   inputs), as the paper states for its 6-D θ; with it AR1 is the paper's joint fit (see ar1.py).
 
