@@ -12,7 +12,8 @@ Two prior sets (``prior=`` of every fit function, and of ``fit_model``):
   typical distance between points does. Against Emukit on Currin (2-D), Park (4-D) and Borehole
   (8-D) (bench/emukit_compare.py, RMSE ratio, median of 5 designs) it took AR1 / NARGP / SFGP on
   Borehole from 6.6 / 5.0 / 2.1 (paper) to 0.99 / 0.79 / 1.6, on Park from 1.24 / 4.7 / 1.25 to
-  0.82 / 2.2 / 1.04; on Currin AR1 is worse (1.08 → 1.33, before its joint refinement below 10·d LF points; NARGP 1.21 → 1.18, SFGP 1.23 → 1.09).
+  0.82 / 2.2 / 1.04; on Currin AR1 is worse (1.08 → 1.33, before its joint refinement below 10·d
+  LF points; NARGP 1.21 → 1.18, SFGP 1.23 → 1.09).
   Not moved towards Emukit's unregularised fit: shifting the location by +2 or +3 brings SFGP to
   parity with Emukit (~1.0) but made SFGP-BO worse on the tuning problem (study1, 10 trials:
   regret after 10 laps 0.051 → 0.058 / 0.061, failed proposals 43 → 69 / 74). Choosing per fit
