@@ -25,7 +25,9 @@ one; two ways of fitting the hyperparameters (``prior=``):
    laps, 5 trials). Without δ's variance prior the refinement reached 1.04 on Currin, but 1–5
    HF points (equal costs included) then collapsed or flipped the HF posterior in 28 of 48
    probe fits on 32 LF points in 6-D; with it 6 of 48, as without the refinement (all six: five
-   HF points at one cost, data that do contradict the LF map).
+   HF points at one cost, data that do contradict the LF map). Without the lengthscale prior
+   (δ's and ρ's kept) it reached Currin 1.06 / 1.11 / 1.14 and Borehole 0.86 / 0.81 / 1.04, but
+   2–5 HF points at one cost collapsed or flipped 13 of the 48 probe fits.
 Outputs are standardised with the LF data's mean and scale, for both fidelities (one transform:
 ρ keeps its meaning in original units). Why each piece (measured, issue 12):
 - The joint fit with a free HF constant collapsed with 1–3 HF points: c_H absorbs the data, then
