@@ -209,49 +209,32 @@ def _lf_cost(X: np.ndarray) -> np.ndarray:
     return 0.1 + ((X - 0.35) ** 2 * w).sum(-1) + 0.05 * np.sin(5.0 * X[:, 0] + 3.0 * X[:, 2])
 
 
-@pytest.mark.parametrize("n_lf", [64, 32])  # 32 < 10·d: the joint refinement runs too
+@pytest.mark.parametrize(
+    ("kind", "n_lf"), [("ar1", 64), ("ar1", 32), ("nargp", 64)]  # AR1 at 32 < 10·d: refined too
+)
 @pytest.mark.parametrize("scale", [0.6, 1.8])
 @pytest.mark.parametrize("n_hf", [1, 2, 3])
-def test_ar1_with_few_hf_points_keeps_the_lf_structure(scale: float, n_hf: int, n_lf: int) -> None:
-    # HF = a·LF + a small bias: a handful of HF points must not flatten or flip the LF map.
+def test_few_hf_points_keep_the_lf_structure(kind: str, n_lf: int, scale: float, n_hf: int) -> None:
+    # HF = a·LF + a small bias: a handful of HF points must not flatten or flip the LF map (for
+    # NARGP a constant mean made it fall back to the HF data's mean between the points).
     X_lf = qmc.Sobol(6, scramble=True, seed=0).random(n_lf)
-    bias = lambda X: 0.02 + 0.01 * X[:, 1]
-    X_test = np.random.default_rng(9).random((400, 6))
-    lf_spread = _lf_cost(X_test).std()
-    for rep in range(3):
-        X_hf = np.random.default_rng([rep, n_hf]).random((n_hf, 6))
-        Y_hf = scale * _lf_cost(X_hf) + bias(X_hf)
-        model = fit_model("ar1", X_lf, _lf_cost(X_lf), X_hf, Y_hf, seed=rep)
-        with torch.no_grad():
-            hf = model.posterior(torch.tensor(X_test))
-            lf = model.posterior(torch.tensor(X_test), fidelity=0.0)
-        rank = spearmanr(hf.mean.squeeze(-1).numpy(), lf.mean.squeeze(-1).numpy())[0]
-        sd = float(hf.variance.sqrt().median())
-        assert model.rho > 0, (rep, model.rho)
-        assert rank >= 0.7, (rep, rank)
-        # not collapsed: the typical HF uncertainty away from the HF points stays a sizeable
-        # fraction of how much the (scaled) cost varies (the issue saw σ ≈ 1e-5 of it)
-        assert sd >= 0.1 * scale * lf_spread, (rep, sd, scale * lf_spread)
-
-
-@pytest.mark.parametrize("scale", [0.6, 1.8])
-@pytest.mark.parametrize("n_hf", [1, 2, 3])
-def test_nargp_with_few_hf_points_keeps_the_lf_structure(scale: float, n_hf: int) -> None:
-    # As for AR1: with 1-3 HF points the HF mean must follow the LF map (a constant mean made it
-    # fall back to the HF data's mean between the points) and keep its uncertainty.
-    X_lf = qmc.Sobol(6, scramble=True, seed=0).random(64)
     bias = lambda X: 0.02 + 0.01 * X[:, 1]
     X_test = torch.tensor(np.random.default_rng(9).random((400, 6)))
     lf_spread = _lf_cost(X_test.numpy()).std()
     for rep in range(3):
         X_hf = np.random.default_rng([rep, n_hf]).random((n_hf, 6))
         Y_hf = scale * _lf_cost(X_hf) + bias(X_hf)
-        model = fit_model("nargp", X_lf, _lf_cost(X_lf), X_hf, Y_hf, seed=rep)
+        model = fit_model(kind, X_lf, _lf_cost(X_lf), X_hf, Y_hf, seed=rep)
         with torch.no_grad():
-            hf, lf = model.posterior(X_test), model.lf.posterior(X_test)
+            hf = model.posterior(X_test)
+            lf = model.posterior(X_test, fidelity=0.0) if kind == "ar1" else model.lf.posterior(X_test)
         rank = spearmanr(hf.mean.squeeze(-1).numpy(), lf.mean.squeeze(-1).numpy())[0]
         sd = float(hf.variance.sqrt().median())
+        if kind == "ar1":
+            assert model.rho > 0, (rep, model.rho)
         assert rank >= 0.7, (rep, rank)
+        # not collapsed: the typical HF uncertainty away from the HF points stays a sizeable
+        # fraction of how much the (scaled) cost varies (the issue saw σ ≈ 1e-5 of it)
         assert sd >= 0.1 * scale * lf_spread, (rep, sd, scale * lf_spread)
 
 

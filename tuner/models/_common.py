@@ -234,10 +234,14 @@ def fit_with_restarts(
     return best_loss
 
 
-def refine_map(mll: ExactMarginalLogLikelihood, loss: float, maxiter: int = DEFAULT_MAXITER) -> float:
+def refine_map(
+    mll: ExactMarginalLogLikelihood, loss: float | None = None, maxiter: int = DEFAULT_MAXITER
+) -> float:
     """L-BFGS-B from the model's current hyperparameters; kept only if it lowers ``loss`` (the
-    current -log evidence per point, priors included), else the model is put back. Returns the
-    loss the model now has. The model is left in train mode."""
+    current -log evidence per point, priors included; computed if not given), else the model is
+    put back. Returns the loss the model now has. The model is left in train mode."""
+    if loss is None:
+        loss = negative_mll(mll)
     state = copy.deepcopy(mll.model.state_dict())
     refined = _run_lbfgs(mll, maxiter)
     if refined <= loss:

@@ -89,7 +89,7 @@ from tuner.models._common import (
     check_prior,
     dim_scaled_loc,
     fit_with_restarts,
-    negative_mll,
+    lengthscale_prior_for,
     noise_interval,
     prior_mode,
     refine_map,
@@ -368,7 +368,7 @@ def _fit_recursive(
         Yh,
         noise_bounds=noise_bounds,
         standardize=(centre, scale),
-        lengthscale_prior=LogNormalPrior(dim_scaled_loc(d), DIM_SCALED_SCALE) if refine else None,
+        lengthscale_prior=lengthscale_prior_for("auto", d) if refine else None,
         rho_prior=HF_RHO_PRIOR if refine else None,
         delta_variance_prior=DELTA_VARIANCE_PRIOR if refine else None,
     )
@@ -385,8 +385,7 @@ def _fit_recursive(
     model.hf_fit = hf  # what the HF stage found (ρ, δ scale, β, restricted likelihood)
     model.refined = refine
     if refine:
-        mll = ExactMarginalLogLikelihood(model.likelihood, model)
-        refine_map(mll, negative_mll(mll), maxiter)
+        refine_map(ExactMarginalLogLikelihood(model.likelihood, model), maxiter=maxiter)
     model.eval()
     return model
 

@@ -18,7 +18,7 @@ from hil_bridge.errors import UserError
 FIG6 = ("study1", "study2", "study3")
 FIG7 = ("D+1%", "D+5%", "D+10%")
 FIG6_METHODS, FIG7_METHODS = "ar1,nargp,sfgp,ar1_fa", "ar1,sfgp"
-DEFAULTS = {"trials": 10, "n_init": 2, "n_hf": 20, "seed": 0}
+DEFAULTS = {"trials": 10, "n_init": 2, "n_hf": 20, "seed": 0, "prior": "auto"}
 
 
 def register(bsub: argparse._SubParsersAction) -> None:
@@ -40,7 +40,7 @@ def register(bsub: argparse._SubParsersAction) -> None:
                      help="HF evaluations per trial (default %(default)s)")
     reg.add_argument("--seed", type=int_at_least(0), default=DEFAULTS["seed"],
                      help="seed of stage 1 (the LF sets) and of the trials (default %(default)s)")
-    reg.add_argument("--prior", choices=("auto", "paper"), default="auto",
+    reg.add_argument("--prior", choices=("auto", "paper"), default=DEFAULTS["prior"],
                      help="the models' prior set: auto (default) or the paper's exact settings")
     reg.add_argument("--replot", action="store_true",
                      help="only redraw the PNGs from an existing --out JSON")
@@ -91,8 +91,6 @@ def _command(args: argparse.Namespace, studies: list[str], methods: list[str]) -
     for name, default in DEFAULTS.items():
         if getattr(args, name) != default:
             parts.append(f"--{name.replace('_', '-')} {getattr(args, name)}")
-    if args.prior == "paper":
-        parts.append("--prior paper")
     return " ".join(parts)
 
 
