@@ -159,7 +159,8 @@ def main() -> int:
     ap.add_argument("--designs", default=DEFAULT_DESIGNS,
                     help="design seeds, 'a-b' or comma-separated (default %(default)s; SFGP's defaults "
                     "were chosen on 0-4, NARGP's and AR1's refinement looking at 0-9; 10-19 were "
-                    "first run after those choices)")
+                    "first run after those choices; the refinement's mean and δ prior were chosen "
+                    "on 0-19, with 20-29 seen for three variants)")
     ap.add_argument("--out", default=str(HERE / "results" / "emukit_compare.json"))
     args = ap.parse_args()
     designs = _design_seeds(args.designs)

@@ -191,6 +191,33 @@ def test_ar1_refines_jointly_when_the_lf_set_is_too_small_to_stand_alone(monkeyp
     assert sum(a for a, _ in refined) <= 0.9 * sum(b for b, _ in alone), (refined, alone)
 
 
+def test_refined_ar1_reads_rho_from_the_outputs_level() -> None:
+    # Currin's LF map is a local average of its HF one (ρ = 1, δ ≈ 0 in raw units). From 12 LF
+    # and 5 HF points the shape alone put ρ anywhere in 0.73-1.24 (the HF stage's estimates
+    # here); a zero mean in raw units lets the HF data's level tell ρ, as Emukit's ML (0.97-1.02
+    # on these designs) does, and the empirical δ prior lets the HF points read as LF data.
+    for seed in range(10, 15):
+        rng = np.random.default_rng([seed, 2, 12])  # bench/emukit_compare.py's designs
+        X_lf, X_hf = rng.random((12, 2)), rng.random((5, 2))
+        model = fit_model("ar1", X_lf, CURRIN.low(X_lf), X_hf, CURRIN.high(X_hf), seed=0)
+        variances = model.covar_module.outputscales.detach()
+        assert model.refined and abs(model.rho - 1.0) <= 0.1, (seed, model.rho)
+        assert variances[1] <= 0.05 * variances[0], (seed, variances)
+
+
+def test_the_empirical_delta_prior_is_bounded_by_the_data() -> None:
+    from tuner.models._common import DELTA_VARIANCE_PRIOR
+    from tuner.models.ar1 import DELTA_VARIANCE_FLOOR, empirical_delta_variance_prior
+
+    mu = torch.tensor([0.0, 1.0, -1.0, 0.5])
+    a, b = empirical_delta_variance_prior(mu + torch.tensor([0.2, -0.2, 0.2, -0.2]), mu)
+    assert (a - 1.0) / b == pytest.approx(0.04)  # the mode: the mean squared departure
+    a, b = empirical_delta_variance_prior(mu.clone(), mu)  # HF = LF exactly: the floor
+    assert (a - 1.0) / b == pytest.approx(DELTA_VARIANCE_FLOOR)
+    # two points bound nothing (a pair of failed laps at one cost): the fixed prior
+    assert empirical_delta_variance_prior(mu[:2] + 1.0, mu[:2]) == DELTA_VARIANCE_PRIOR
+
+
 def test_ar1_keeps_the_recursive_fit_when_the_lf_set_is_large() -> None:
     # The study LF sets (88 points in 6-D) are past 10·d: the fit stays Le Gratiet's recursive
     # one, as fast as before and with no priors on the joint model.

@@ -15,19 +15,28 @@ one; two ways of fitting the hyperparameters (``prior=``):
    prior (restricted likelihood). Matrices are n_HF × n_HF, so a handful of restarts is cheap.
 3. Only with fewer than 10·d LF points (``MIN_LF_PER_DIM``; the 10·d rule of computer
    experiments), where step 1 sees too few points to fix the LF kernel: one joint MAP refinement
-   of all hyperparameters from steps 1–2, over LF + HF, with the same priors (dimension-scaled
-   lengthscales on both kernels, ρ ~ N(1, 0.5²), δ's variance Gamma(3, 6)); kept only if it
-   raises the posterior. Against Emukit (RMSE ratio, median) it took Currin (12 LF in 2-D) from
-   1.33 / 1.46 / 1.37 to 1.18 / 1.18 / 1.18 on designs 0–4 / 5–9 / 10–19, Borehole (60 in 8-D)
-   from 0.99 / 1.02 / 1.31 to 0.96 / 0.83 / 1.21; Park unchanged. The study LF sets (88 points in
-   6-D) are past the threshold: the tuning problem keeps steps 1–2 alone, which a refinement of
-   every fit would cost 0.3–0.5 s per proposal and, on study1, regret (0.036 → 0.043 after 10
-   laps, 5 trials). Without δ's variance prior the refinement reached 1.04 on Currin, but 1–5
-   HF points (equal costs included) then collapsed or flipped the HF posterior in 28 of 48
-   probe fits on 32 LF points in 6-D; with it 6 of 48, as without the refinement (all six: five
-   HF points at one cost, data that do contradict the LF map). Without the lengthscale prior
-   (δ's and ρ's kept) it reached Currin 1.06 / 1.11 / 1.14 and Borehole 0.86 / 0.81 / 1.04, but
-   2–5 HF points at one cost collapsed or flipped 13 of the 48 probe fits.
+   of all hyperparameters from steps 1–2, over LF + HF, kept only if it raises the posterior.
+   It uses Emukit's mean convention, zero in the outputs' own units (``RawZeroMean``: HF ≈ ρ·LF
+   in raw units, so the HF data's level tells ρ where their shape cannot), the dimension-scaled
+   lengthscale prior on both kernels, ρ ~ N(1, 0.5²), and for δ's variance an empirical prior
+   (``empirical_delta_variance_prior``: Gamma(1.5) with its mode at the HF points' mean square
+   departure from the LF posterior mean; Gamma(3, 6) below 3 HF points). Against Emukit (RMSE
+   ratio, median of designs 0–4 / 5–9 / 10–19 / 20–29, ``bench/emukit_compare.py``):
+   - the recursive fit alone: Currin (12 LF in 2-D) 1.33 / 1.46 / 1.37 / –, Borehole (60 in 8-D)
+     0.99 / 1.02 / 1.31 / –;
+   - refined with a free constant per fidelity and Gamma(3, 6) on δ's variance: Currin 1.18 /
+     1.18 / 1.18 / 1.11, Park (30 in 4-D) 0.82 / 0.60 / 0.69 / 0.48, Borehole 0.96 / 0.83 /
+     1.21 / 1.17; on Currin's designs 0–19 Emukit's ρ is 0.86–1.17, that fit's 0.71–1.25;
+   - as built (ρ 0.96–1.07 on Currin 10–19): Currin 1.00 / 0.96 / 0.98 / 1.02, Park 0.98 / 0.56 / 0.75 / 0.72, Borehole 0.87 /
+     0.81 / 1.14 / 1.08 (designs 20–29 were seen for three variants of the two changes).
+   On 32 LF points in 6-D with 1–5 HF points (scaled LF maps, or all HF points at one cost) 1 of
+   45 probe fits lost the LF map (rank < 0.7, ρ → 0 or σ collapsed), 6 of 45 before. Measured,
+   not adopted: either change alone (Currin 1.05–1.13 with the empirical δ prior, 1.07–1.19 with
+   a mean tied to ρ); without the lengthscale prior Borehole 10–19 reached 1.03 but 5 of the 45
+   probe fits collapsed. The study LF sets (88 points in 6-D) are past the threshold: the tuning
+   problem keeps steps 1–2 alone, which a refinement of every fit would cost 0.3–0.5 s per
+   proposal and, on study1, regret (0.036 → 0.043 after 10 laps, 5 trials; measured with the
+   earlier refinement).
 Outputs are standardised with the LF data's mean and scale, for both fidelities (one transform:
 ρ keeps its meaning in original units). Why each piece (measured, issue 12):
 - The joint fit with a free HF constant collapsed with 1–3 HF points: c_H absorbs the data, then
@@ -37,10 +46,11 @@ Outputs are standardised with the LF data's mean and scale, for both fidelities 
 - Priors (LF-standardised scale): ρ ~ N(1, 0.5²); δ's variance ~ Gamma(3, 6); δ's lengthscales the
   dimension-scaled prior. On the study LF sets with 2–3 random nominal laps (often failures at the
   same cost) this kept ρ ≥ 0.03 and σ ≥ 0.34 LF std in all 18 fits; with N(1, 1) and Gamma(2, 4)
-  2 of 18 flipped sign and 3 collapsed to σ ≈ 0.06. The prior keeps δ's variance at 0.2–0.4 on
-  Currin, where Emukit's ML finds 0.0008 and so reads its 5 HF points almost as LF data; a
-  weaker Gamma(2, 20) took the RMSE ratio to Emukit there from 1.33 to 1.19 but study3's regret
-  after 10 laps from 0.027 to 0.032 (study1 0.036 → 0.038, study2 0.033 → 0.034; 10 trials).
+  2 of 18 flipped sign and 3 collapsed to σ ≈ 0.06. In step 2 the prior keeps δ's variance at
+  0.2–0.4 on Currin, where Emukit's ML finds 0.0008 and so reads its 5 HF points almost as LF
+  data (step 3's empirical prior takes it to ~0.002 there); a weaker Gamma(2, 20) in step 2 took
+  the RMSE ratio to Emukit there from 1.33 to 1.19 but study3's regret after 10 laps from 0.027
+  to 0.032 (study1 0.036 → 0.038, study2 0.033 → 0.034; 10 trials).
 
 ``"paper"`` — the paper's settings: all hyperparameters (both kernels, ρ, per-fidelity constant
 means and noises) trained jointly by the marginal likelihood, Gamma(3, 6) on the LF and δ
@@ -106,6 +116,10 @@ JITTER = 1e-8
 # Below this many LF points per input the LF GP alone is poorly determined (the 10·d rule for
 # computer experiments, Loeppky, Sacks & Welch 2009), so the recursive fit is refined jointly.
 MIN_LF_PER_DIM = 10
+# The refinement's δ-variance prior (``empirical_delta_variance_prior``).
+EMPIRICAL_DELTA_SHAPE = 1.5
+EMPIRICAL_DELTA_MIN_HF = 3
+DELTA_VARIANCE_FLOOR = 1e-3
 
 
 class AR1Kernel(Kernel):
@@ -237,6 +251,23 @@ class FidelityConstantMean(Mean):
         return self.constants[0] + (self.constants[1] - self.constants[0]) * fid
 
 
+class RawZeroMean(Mean):
+    """Zero in the outputs' own units, for both fidelities: −C/S on the standardised scale,
+    with (C, S) the standardisation.
+
+    Emukit's and Kennedy & O'Hagan's convention: the GPs' variance, not a free constant, carries
+    the outputs' level, so the HF level as well as the HF shape tells ρ (HF ≈ ρ·LF in raw units).
+    What a joint fit on a small LF set needs (``_fit_recursive``, step 3).
+    """
+
+    def __init__(self, offset: float) -> None:
+        super().__init__()
+        self.offset = float(offset)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return torch.full_like(x[..., -1], -self.offset)
+
+
 class AR1GP(SingleTaskGP):
     """The AR1 model; data are stacked as [X, fidelity] rows, LF first."""
 
@@ -252,7 +283,10 @@ class AR1GP(SingleTaskGP):
         lengthscale_prior: tuple[float, float] | Prior | None = LENGTHSCALE_PRIOR,
         rho_prior: tuple[float, float] | None = RHO_PRIOR,
         delta_variance_prior: tuple[float, float] | None = None,
+        raw_zero_mean: bool = False,
     ) -> None:
+        """``raw_zero_mean``: ``RawZeroMean`` (needs ``standardize``) instead of a free constant
+        per fidelity."""
         d = X_lf.shape[-1] if X_lf.shape[0] else X_hf.shape[-1]
         X = torch.cat([_with_fidelity(X_lf, 0.0), _with_fidelity(X_hf, 1.0)], dim=0)
         Y = torch.cat([Y_lf, Y_hf], dim=0)
@@ -260,13 +294,18 @@ class AR1GP(SingleTaskGP):
         # ONE mean/scale for both fidelities (per-fidelity scaling would rescale ρ): pooled over
         # both by default, or the given (centre, scale) — the recursive fit uses the LF data's.
         transform = Standardize(m=1) if standardize is None else FixedStandardize(*standardize)
+        kernel = AR1Kernel(d, rho_prior=rho_prior, lengthscale_prior=lengthscale_prior,
+                           delta_variance_prior=delta_variance_prior)
+        if raw_zero_mean and standardize is None:
+            raise ValueError("a raw zero mean needs a given standardisation (centre, scale)")
+        mean = (RawZeroMean(standardize[0] / standardize[1]) if raw_zero_mean
+                else FidelityConstantMean())
         super().__init__(
             X,
             Y,
             likelihood=likelihood,
-            covar_module=AR1Kernel(d, rho_prior=rho_prior, lengthscale_prior=lengthscale_prior,
-                                   delta_variance_prior=delta_variance_prior),
-            mean_module=FidelityConstantMean(),
+            covar_module=kernel,
+            mean_module=mean,
             outcome_transform=transform,
         )
         self.d = d
@@ -361,33 +400,56 @@ def _fit_recursive(
     hf = _fit_hf_stage(Xh, y, mu, cov, d, seed=seed, noise_bounds=noise_bounds, maxiter=maxiter)
 
     refine = Xl.shape[0] < MIN_LF_PER_DIM * d
-    model = AR1GP(  # the recursive fit's priors, on the joint model only where it is refined
-        Xl,
-        Yl,
-        Xh,
-        Yh,
-        noise_bounds=noise_bounds,
-        standardize=(centre, scale),
-        lengthscale_prior=lengthscale_prior_for("auto", d) if refine else None,
-        rho_prior=HF_RHO_PRIOR if refine else None,
-        delta_variance_prior=DELTA_VARIANCE_PRIOR if refine else None,
+    lf_var = lf.covar_module.outputscale.detach().reshape(())
+    c_lf = float(lf.mean_module.constant.detach())
+    if not refine:  # steps 1-2 as they stand: the joint model only holds them (no priors)
+        model = AR1GP(Xl, Yl, Xh, Yh, noise_bounds=noise_bounds, standardize=(centre, scale),
+                      lengthscale_prior=None, rho_prior=None)
+        _start_from_stages(model, lf, hf, lf_var, hf["outputscale"])
+        model.mean_module.constants.data = torch.tensor(
+            [c_lf, hf["rho"] * c_lf + hf["beta"]], dtype=DTYPE
+        )
+    else:  # step 3, from steps 1-2
+        delta_prior = empirical_delta_variance_prior(y, mu)
+        model = AR1GP(Xl, Yl, Xh, Yh, noise_bounds=noise_bounds, standardize=(centre, scale),
+                      lengthscale_prior=lengthscale_prior_for("auto", d), rho_prior=HF_RHO_PRIOR,
+                      delta_variance_prior=delta_prior, raw_zero_mean=True)
+        a, b = delta_prior
+        # the LF kernel now carries the level the LF constant did; δ starts at most at its mode
+        _start_from_stages(model, lf, hf, lf_var + (c_lf + centre / scale) ** 2,
+                           hf["outputscale"].clamp(max=(a - 1.0) / b))
+        refine_map(ExactMarginalLogLikelihood(model.likelihood, model), maxiter=maxiter)
+    model.hf_fit = hf  # what the HF stage found (ρ, δ scale, β, restricted likelihood)
+    model.refined = refine
+    model.eval()
+    return model
+
+
+def _start_from_stages(
+    model: AR1GP, lf: SingleTaskGP, hf: dict[str, Any], lf_var: Tensor, delta_var: Tensor
+) -> None:
+    """The joint model's kernel and noise at the values steps 1-2 found."""
+    k, d = model.covar_module, model.d
+    k.lengthscales = torch.stack(
+        [lf.covar_module.base_kernel.lengthscale.detach().reshape(d), hf["lengthscale"]]
     )
-    k = model.covar_module
-    base = lf.covar_module.base_kernel
-    k.lengthscales = torch.stack([base.lengthscale.detach().reshape(d), hf["lengthscale"]])
-    k.outputscales = torch.stack([lf.covar_module.outputscale.detach().reshape(()), hf["outputscale"]])
+    k.outputscales = torch.stack([lf_var, delta_var])
     k.rho.data.fill_(hf["rho"])
     model.likelihood.noise_covar.noise = torch.stack(
         [lf.likelihood.noise.detach().reshape(()), hf["noise"]]
     )
-    c_lf = float(lf.mean_module.constant.detach())
-    model.mean_module.constants.data = torch.tensor([c_lf, hf["rho"] * c_lf + hf["beta"]], dtype=DTYPE)
-    model.hf_fit = hf  # what the HF stage found (ρ, δ scale, β, restricted likelihood)
-    model.refined = refine
-    if refine:
-        refine_map(ExactMarginalLogLikelihood(model.likelihood, model), maxiter=maxiter)
-    model.eval()
-    return model
+
+
+def empirical_delta_variance_prior(y: Tensor, mu: Tensor) -> tuple[float, float]:
+    """δ's variance prior for the joint refinement: Gamma(1.5, ·) with its mode at the HF points'
+    mean squared departure from the LF posterior mean (ρ = 1; LF-standardised units), floored
+    at ``DELTA_VARIANCE_FLOOR``: the data bound how big δ is, and the wide shape lets it grow
+    ~3× past that. Below ``EMPIRICAL_DELTA_MIN_HF`` points there is no such bound: the
+    recursive fit's Gamma(3, 6)."""
+    if y.shape[0] < EMPIRICAL_DELTA_MIN_HF:
+        return DELTA_VARIANCE_PRIOR
+    mode = max(float((y - mu).pow(2).mean()), DELTA_VARIANCE_FLOOR)
+    return EMPIRICAL_DELTA_SHAPE, (EMPIRICAL_DELTA_SHAPE - 1.0) / mode
 
 
 def _fit_hf_stage(
