@@ -8,7 +8,7 @@ import torch
 from scipy.stats import qmc, spearmanr
 
 from tuner.models import fit_model
-from tuner.models.ar1 import AR1GP
+from tuner.models.ar1 import AR1GP, FidelityConstantMean, RawZeroMean
 from tuner.testfunctions import BOREHOLE, CURRIN, FORRESTER, PARK
 
 torch.set_num_threads(1)
@@ -193,7 +193,7 @@ def test_ar1_refines_jointly_when_the_lf_set_is_too_small_to_stand_alone(monkeyp
 
 def test_refined_ar1_reads_rho_from_the_outputs_level() -> None:
     # Currin's LF map is a local average of its HF one (ρ = 1, δ ≈ 0 in raw units). From 12 LF
-    # and 5 HF points the shape alone put ρ anywhere in 0.73-1.24 (the HF stage's estimates
+    # and 5 HF points the shape alone put ρ anywhere in 0.73-1.10 (the HF stage's estimates
     # here); a zero mean in raw units lets the HF data's level tell ρ, as Emukit's ML (0.97-1.02
     # on these designs) does, and the empirical δ prior lets the HF points read as LF data.
     for seed in range(10, 15):
@@ -201,8 +201,20 @@ def test_refined_ar1_reads_rho_from_the_outputs_level() -> None:
         X_lf, X_hf = rng.random((12, 2)), rng.random((5, 2))
         model = fit_model("ar1", X_lf, CURRIN.low(X_lf), X_hf, CURRIN.high(X_hf), seed=0)
         variances = model.covar_module.outputscales.detach()
-        assert model.refined and abs(model.rho - 1.0) <= 0.1, (seed, model.rho)
+        assert model.refined and isinstance(model.mean_module, RawZeroMean), seed
+        assert abs(model.rho - 1.0) <= 0.1, (seed, model.rho)
         assert variances[1] <= 0.05 * variances[0], (seed, variances)
+
+
+def test_refined_ar1_does_not_read_an_hf_offset_as_rho() -> None:
+    # HF = Currin's HF map + 10: the levels no longer say ρ (raw zero mean alone put ρ at 1.93
+    # on design 11). The free constants win the penalised evidence and ρ stays near the shape's 1.
+    for seed in range(10, 15):
+        rng = np.random.default_rng([seed, 2, 12])
+        X_lf, X_hf = rng.random((12, 2)), rng.random((5, 2))
+        model = fit_model("ar1", X_lf, CURRIN.low(X_lf), X_hf, CURRIN.high(X_hf) + 10.0, seed=0)
+        assert isinstance(model.mean_module, FidelityConstantMean), seed
+        assert abs(model.rho - 1.0) <= 0.3, (seed, model.rho)
 
 
 def test_the_empirical_delta_prior_is_bounded_by_the_data() -> None:

@@ -14,29 +14,36 @@ one; two ways of fitting the hyperparameters (``prior=``):
    points — y_H ~ N(ρ·μ_L + β, ρ²·Σ_L + k_δ + σ²) — with β (δ's mean) integrated out under a flat
    prior (restricted likelihood). Matrices are n_HF × n_HF, so a handful of restarts is cheap.
 3. Only with fewer than 10·d LF points (``MIN_LF_PER_DIM``; the 10·d rule of computer
-   experiments), where step 1 sees too few points to fix the LF kernel: one joint MAP refinement
-   of all hyperparameters from steps 1–2, over LF + HF, kept only if it raises the posterior.
-   It uses Emukit's mean convention, zero in the outputs' own units (``RawZeroMean``: HF ≈ ρ·LF
-   in raw units, so the HF data's level tells ρ where their shape cannot), the dimension-scaled
-   lengthscale prior on both kernels, ρ ~ N(1, 0.5²), and for δ's variance an empirical prior
-   (``empirical_delta_variance_prior``: Gamma(1.5) with its mode at the HF points' mean square
-   departure from the LF posterior mean; Gamma(3, 6) below 3 HF points). Against Emukit (RMSE
-   ratio, median of designs 0–4 / 5–9 / 10–19 / 20–29, ``bench/emukit_compare.py``):
+   experiments), where step 1 sees too few points to fix the LF kernel: a joint MAP refinement
+   of all hyperparameters from steps 1–2, over LF + HF, each kept only if it raises the
+   posterior, under two mean conventions; the better posterior (BIC's ln n for the two free
+   constants) is kept:
+   - Emukit's zero mean in the outputs' own units (``RawZeroMean``): HF ≈ ρ·LF in raw units, so
+     the HF data's level tells ρ where their shape cannot; δ's variance gets an empirical prior
+     (``empirical_delta_variance_prior``: Gamma(1.5) with its mode at the HF points' mean square
+     departure from the LF posterior mean; Gamma(3, 6) below 3 HF points);
+   - a free constant per fidelity with Gamma(3, 6) on δ's variance, for HF data at a level of
+     their own (Currin's HF map + 10: the raw zero alone put ρ at 1.93, this keeps 0.76–1.09).
+   Both with the dimension-scaled lengthscale prior on both kernels and ρ ~ N(1, 0.5²). Against
+   Emukit (RMSE ratio, median of designs 0–4 / 5–9 / 10–19 / 20–29, ``bench/emukit_compare.py``):
    - the recursive fit alone: Currin (12 LF in 2-D) 1.33 / 1.46 / 1.37 / –, Borehole (60 in 8-D)
      0.99 / 1.02 / 1.31 / –;
-   - refined with a free constant per fidelity and Gamma(3, 6) on δ's variance: Currin 1.18 /
-     1.18 / 1.18 / 1.11, Park (30 in 4-D) 0.82 / 0.60 / 0.69 / 0.48, Borehole 0.96 / 0.83 /
-     1.21 / 1.17; on Currin's designs 0–19 Emukit's ρ is 0.86–1.17, that fit's 0.71–1.25;
-   - as built (ρ 0.96–1.07 on Currin 10–19): Currin 1.00 / 0.96 / 0.98 / 1.02, Park 0.98 / 0.56 / 0.75 / 0.72, Borehole 0.87 /
-     0.81 / 1.14 / 1.08 (designs 20–29 were seen for three variants of the two changes).
-   On 32 LF points in 6-D with 1–5 HF points (scaled LF maps, or all HF points at one cost) 1 of
-   45 probe fits lost the LF map (rank < 0.7, ρ → 0 or σ collapsed), 6 of 45 before. Measured,
-   not adopted: either change alone (Currin 1.05–1.13 with the empirical δ prior, 1.07–1.19 with
-   a mean tied to ρ); without the lengthscale prior Borehole 10–19 reached 1.03 but 5 of the 45
-   probe fits collapsed. The study LF sets (88 points in 6-D) are past the threshold: the tuning
-   problem keeps steps 1–2 alone, which a refinement of every fit would cost 0.3–0.5 s per
-   proposal and, on study1, regret (0.036 → 0.043 after 10 laps, 5 trials; measured with the
-   earlier refinement).
+   - free constants alone: Currin 1.18 / 1.18 / 1.18 / 1.11, Park (30 in 4-D) 0.82 / 0.60 /
+     0.69 / 0.48, Borehole 0.96 / 0.83 / 1.21 / 1.17; on Currin's designs 0–19 Emukit's ρ is
+     0.86–1.17, this fit's 0.71–1.25;
+   - the raw zero alone: Currin 1.00 / 0.96 / 0.98 / 1.02, Park 0.98 / 0.56 / 0.75 / 0.72,
+     Borehole 0.87 / 0.81 / 1.14 / 1.08 (ρ 0.96–1.07 on Currin 10–19);
+   - as built: the same but Currin 5–9 1.01 (designs 20–29 were seen for three variants).
+   On 32 LF points in 6-D with 1–5 HF points (scaled LF maps, or all HF points at one cost) 6 of
+   45 probe fits lost the LF map (rank < 0.7, ρ → 0 or σ collapsed), as before step 3 had two
+   conventions: all six have 4–5 HF points at one cost, which the free constants explain better
+   (the raw zero alone lost 1). Measured, not adopted: a free LF constant with the HF one tied
+   to ρ, c_H = ρ·c_L + (ρ − 1)·C/S (with the empirical prior Currin 0.99 / 0.96 / 1.05), the
+   empirical prior or the tie alone (Currin 1.05–1.19); without the lengthscale prior Borehole
+   10–19 reached 1.03 but 5 of the 45 probe fits collapsed. The study LF sets (88
+   points in 6-D) are past the threshold: the tuning problem keeps steps 1–2 alone, which a
+   refinement of every fit would cost 0.3–0.5 s per proposal and, on study1, regret (0.036 →
+   0.043 after 10 laps, 5 trials; measured with the free constants).
 Outputs are standardised with the LF data's mean and scale, for both fidelities (one transform:
 ρ keeps its meaning in original units). Why each piece (measured, issue 12):
 - The joint fit with a free HF constant collapsed with 1–3 HF points: c_H absorbs the data, then
@@ -256,8 +263,8 @@ class RawZeroMean(Mean):
     with (C, S) the standardisation.
 
     Emukit's and Kennedy & O'Hagan's convention: the GPs' variance, not a free constant, carries
-    the outputs' level, so the HF level as well as the HF shape tells ρ (HF ≈ ρ·LF in raw units).
-    What a joint fit on a small LF set needs (``_fit_recursive``, step 3).
+    the outputs' level, so the HF level as well as the HF shape tells ρ (HF ≈ ρ·LF in raw units):
+    one of the two conventions of the joint fit on a small LF set (``_fit_recursive``, step 3).
     """
 
     def __init__(self, offset: float) -> None:
@@ -399,37 +406,70 @@ def _fit_recursive(
     y = (Yh.squeeze(-1) - centre) / scale
     hf = _fit_hf_stage(Xh, y, mu, cov, d, seed=seed, noise_bounds=noise_bounds, maxiter=maxiter)
 
+    data, standardize = (Xl, Yl, Xh, Yh), (centre, scale)
     refine = Xl.shape[0] < MIN_LF_PER_DIM * d
-    lf_var = lf.covar_module.outputscale.detach().reshape(())
-    c_lf = float(lf.mean_module.constant.detach())
-    if not refine:  # steps 1-2 as they stand: the joint model only holds them (no priors)
-        model = AR1GP(Xl, Yl, Xh, Yh, noise_bounds=noise_bounds, standardize=(centre, scale),
-                      lengthscale_prior=None, rho_prior=None)
-        _start_from_stages(model, lf, hf, lf_var, hf["outputscale"])
-        model.mean_module.constants.data = torch.tensor(
-            [c_lf, hf["rho"] * c_lf + hf["beta"]], dtype=DTYPE
-        )
-    else:  # step 3, from steps 1-2
-        delta_prior = empirical_delta_variance_prior(y, mu)
-        model = AR1GP(Xl, Yl, Xh, Yh, noise_bounds=noise_bounds, standardize=(centre, scale),
-                      lengthscale_prior=lengthscale_prior_for("auto", d), rho_prior=HF_RHO_PRIOR,
-                      delta_variance_prior=delta_prior, raw_zero_mean=True)
-        a, b = delta_prior
-        # the LF kernel now carries the level the LF constant did; δ starts at most at its mode
-        _start_from_stages(model, lf, hf, lf_var + (c_lf + centre / scale) ** 2,
-                           hf["outputscale"].clamp(max=(a - 1.0) / b))
-        refine_map(ExactMarginalLogLikelihood(model.likelihood, model), maxiter=maxiter)
+    if not refine:  # steps 1-2 as they stand: the joint model only holds them
+        model = _from_stages(data, lf, hf, y, mu, standardize, noise_bounds)
+    else:  # step 3 under both mean conventions; the better penalised posterior is kept
+        fits, n = [], Xl.shape[0] + Xh.shape[0]
+        for raw_zero in (True, False):
+            candidate = _from_stages(data, lf, hf, y, mu, standardize, noise_bounds,
+                                     priors=True, raw_zero=raw_zero)
+            mll = ExactMarginalLogLikelihood(candidate.likelihood, candidate)
+            loss = refine_map(mll, maxiter=maxiter) * n
+            fits.append((loss if raw_zero else loss + math.log(n), candidate))  # BIC: ½·2·ln n
+        model = min(fits, key=lambda fit: fit[0])[1]
     model.hf_fit = hf  # what the HF stage found (ρ, δ scale, β, restricted likelihood)
     model.refined = refine
     model.eval()
     return model
 
 
-def _start_from_stages(
-    model: AR1GP, lf: SingleTaskGP, hf: dict[str, Any], lf_var: Tensor, delta_var: Tensor
-) -> None:
-    """The joint model's kernel and noise at the values steps 1-2 found."""
-    k, d = model.covar_module, model.d
+def _from_stages(
+    data: tuple[Tensor, Tensor, Tensor, Tensor],
+    lf: SingleTaskGP,
+    hf: dict[str, Any],
+    y: Tensor,
+    mu: Tensor,
+    standardize: tuple[float, float],
+    noise_bounds: tuple[float, float],
+    *,
+    priors: bool = False,
+    raw_zero: bool = False,
+) -> AR1GP:
+    """The joint model at the values steps 1-2 found; ``priors``: with step 3's priors (δ's
+    variance: the empirical one under the raw zero mean, else Gamma(3, 6)). Under the raw zero
+    mean the LF kernel starts with the level the LF constant carried, δ at most at its mode."""
+    Xl, Yl, Xh, Yh = data
+    d = Xl.shape[-1]
+    delta_prior = None
+    if priors:
+        delta_prior = empirical_delta_variance_prior(y, mu) if raw_zero else DELTA_VARIANCE_PRIOR
+    model = AR1GP(
+        Xl,
+        Yl,
+        Xh,
+        Yh,
+        noise_bounds=noise_bounds,
+        standardize=standardize,
+        lengthscale_prior=lengthscale_prior_for("auto", d) if priors else None,
+        rho_prior=HF_RHO_PRIOR if priors else None,
+        delta_variance_prior=delta_prior,
+        raw_zero_mean=raw_zero,
+    )
+    lf_var = lf.covar_module.outputscale.detach().reshape(())
+    delta_var = hf["outputscale"]
+    c_lf = float(lf.mean_module.constant.detach())
+    if raw_zero:
+        lf_var = lf_var + (c_lf + standardize[0] / standardize[1]) ** 2
+        if delta_prior is not None:
+            a, b = delta_prior
+            delta_var = delta_var.clamp(max=(a - 1.0) / b)
+    else:
+        model.mean_module.constants.data = torch.tensor(
+            [c_lf, hf["rho"] * c_lf + hf["beta"]], dtype=DTYPE
+        )
+    k = model.covar_module
     k.lengthscales = torch.stack(
         [lf.covar_module.base_kernel.lengthscale.detach().reshape(d), hf["lengthscale"]]
     )
@@ -438,6 +478,7 @@ def _start_from_stages(
     model.likelihood.noise_covar.noise = torch.stack(
         [lf.likelihood.noise.detach().reshape(()), hf["noise"]]
     )
+    return model
 
 
 def empirical_delta_variance_prior(y: Tensor, mu: Tensor) -> tuple[float, float]:
