@@ -8,7 +8,14 @@ import torch
 from scipy.stats import qmc, spearmanr
 
 from tuner.models import fit_model
-from tuner.models.ar1 import AR1GP, FidelityConstantMean, RawZeroMean
+from tuner.models._common import DELTA_VARIANCE_PRIOR
+from tuner.models.ar1 import (
+    AR1GP,
+    DELTA_VARIANCE_FLOOR,
+    FidelityConstantMean,
+    RawZeroMean,
+    empirical_delta_variance_prior,
+)
 from tuner.testfunctions import BOREHOLE, CURRIN, FORRESTER, PARK
 
 torch.set_num_threads(1)
@@ -218,9 +225,6 @@ def test_refined_ar1_does_not_read_an_hf_offset_as_rho() -> None:
 
 
 def test_the_empirical_delta_prior_is_bounded_by_the_data() -> None:
-    from tuner.models._common import DELTA_VARIANCE_PRIOR
-    from tuner.models.ar1 import DELTA_VARIANCE_FLOOR, empirical_delta_variance_prior
-
     mu = torch.tensor([0.0, 1.0, -1.0, 0.5])
     a, b = empirical_delta_variance_prior(mu + torch.tensor([0.2, -0.2, 0.2, -0.2]), mu)
     assert (a - 1.0) / b == pytest.approx(0.04)  # the mode: the mean squared departure

@@ -40,10 +40,10 @@ one; two ways of fitting the hyperparameters (``prior=``):
    (the raw zero alone lost 1). Measured, not adopted: a free LF constant with the HF one tied
    to ρ, c_H = ρ·c_L + (ρ − 1)·C/S (with the empirical prior Currin 0.99 / 0.96 / 1.05), the
    empirical prior or the tie alone (Currin 1.05–1.19); without the lengthscale prior Borehole
-   10–19 reached 1.03 but 5 of the 45 probe fits collapsed. The study LF sets (88
-   points in 6-D) are past the threshold: the tuning problem keeps steps 1–2 alone, which a
-   refinement of every fit would cost 0.3–0.5 s per proposal and, on study1, regret (0.036 →
-   0.043 after 10 laps, 5 trials; measured with the free constants).
+   10–19 reached 1.03 but 5 of the 45 probe fits collapsed. The study LF sets (88 points in
+   6-D) are past the threshold: the tuning problem keeps steps 1–2 alone, which a refinement of
+   every fit would cost 0.3–0.5 s per proposal and, on study1, regret (0.036 → 0.043 after 10
+   laps, 5 trials; measured with the free constants).
 Outputs are standardised with the LF data's mean and scale, for both fidelities (one transform:
 ρ keeps its meaning in original units). Why each piece (measured, issue 12):
 - The joint fit with a free HF constant collapsed with 1–3 HF points: c_H absorbs the data, then
@@ -300,11 +300,11 @@ class AR1GP(SingleTaskGP):
         likelihood = _GaussianLikelihoodBase(noise_covar=FidelityNoise(noise_bounds))
         # ONE mean/scale for both fidelities (per-fidelity scaling would rescale ρ): pooled over
         # both by default, or the given (centre, scale) — the recursive fit uses the LF data's.
+        if raw_zero_mean and standardize is None:
+            raise ValueError("a raw zero mean needs a given standardisation (centre, scale)")
         transform = Standardize(m=1) if standardize is None else FixedStandardize(*standardize)
         kernel = AR1Kernel(d, rho_prior=rho_prior, lengthscale_prior=lengthscale_prior,
                            delta_variance_prior=delta_variance_prior)
-        if raw_zero_mean and standardize is None:
-            raise ValueError("a raw zero mean needs a given standardisation (centre, scale)")
         mean = (RawZeroMean(standardize[0] / standardize[1]) if raw_zero_mean
                 else FidelityConstantMean())
         super().__init__(
@@ -409,12 +409,13 @@ def _fit_recursive(
     data, standardize = (Xl, Yl, Xh, Yh), (centre, scale)
     refine = Xl.shape[0] < MIN_LF_PER_DIM * d
     if not refine:  # steps 1-2 as they stand: the joint model only holds them
-        model = _from_stages(data, lf, hf, y, mu, standardize, noise_bounds)
+        model = _from_stages(data, lf, hf, standardize, noise_bounds)
     else:  # step 3 under both mean conventions; the better penalised posterior is kept
         fits, n = [], Xl.shape[0] + Xh.shape[0]
         for raw_zero in (True, False):
-            candidate = _from_stages(data, lf, hf, y, mu, standardize, noise_bounds,
-                                     priors=True, raw_zero=raw_zero)
+            delta_prior = empirical_delta_variance_prior(y, mu) if raw_zero else DELTA_VARIANCE_PRIOR
+            candidate = _from_stages(data, lf, hf, standardize, noise_bounds,
+                                     delta_prior=delta_prior, raw_zero=raw_zero)
             mll = ExactMarginalLogLikelihood(candidate.likelihood, candidate)
             loss = refine_map(mll, maxiter=maxiter) * n
             fits.append((loss if raw_zero else loss + math.log(n), candidate))  # BIC: ½·2·ln n
@@ -429,22 +430,18 @@ def _from_stages(
     data: tuple[Tensor, Tensor, Tensor, Tensor],
     lf: SingleTaskGP,
     hf: dict[str, Any],
-    y: Tensor,
-    mu: Tensor,
     standardize: tuple[float, float],
     noise_bounds: tuple[float, float],
     *,
-    priors: bool = False,
+    delta_prior: tuple[float, float] | None = None,
     raw_zero: bool = False,
 ) -> AR1GP:
-    """The joint model at the values steps 1-2 found; ``priors``: with step 3's priors (δ's
-    variance: the empirical one under the raw zero mean, else Gamma(3, 6)). Under the raw zero
-    mean the LF kernel starts with the level the LF constant carried, δ at most at its mode."""
+    """The joint model at the values steps 1-2 found. ``delta_prior``: step 3's priors, with this
+    Gamma on δ's variance (None: no priors). ``raw_zero`` (step 3 only): the LF kernel starts with
+    the level the LF constant carried, δ at most at its prior's mode."""
     Xl, Yl, Xh, Yh = data
     d = Xl.shape[-1]
-    delta_prior = None
-    if priors:
-        delta_prior = empirical_delta_variance_prior(y, mu) if raw_zero else DELTA_VARIANCE_PRIOR
+    priors = delta_prior is not None
     model = AR1GP(
         Xl,
         Yl,
@@ -461,10 +458,9 @@ def _from_stages(
     delta_var = hf["outputscale"]
     c_lf = float(lf.mean_module.constant.detach())
     if raw_zero:
-        lf_var = lf_var + (c_lf + standardize[0] / standardize[1]) ** 2
-        if delta_prior is not None:
-            a, b = delta_prior
-            delta_var = delta_var.clamp(max=(a - 1.0) / b)
+        a, b = delta_prior
+        lf_var = lf_var + (c_lf + model.mean_module.offset) ** 2
+        delta_var = delta_var.clamp(max=(a - 1.0) / b)
     else:
         model.mean_module.constants.data = torch.tensor(
             [c_lf, hf["rho"] * c_lf + hf["beta"]], dtype=DTYPE
