@@ -281,6 +281,36 @@ def test_few_hf_points_keep_the_lf_structure(kind: str, n_lf: int, scale: float,
         assert sd >= 0.1 * scale * lf_spread, (rep, sd, scale * lf_spread)
 
 
+def _hartmann3_cost(X: np.ndarray) -> np.ndarray:
+    """4 − Hartmann-3: a 3-D cost with four basins, ~[0.1, 4]."""
+    A = np.array([[3.0, 10, 30], [0.1, 10, 35], [3.0, 10, 30], [0.1, 10, 35]])
+    P = 1e-4 * np.array([[3689, 1170, 2673], [4699, 4387, 7470], [1091, 8732, 5547],
+                         [381, 5743, 8828]])
+    a = np.array([1.0, 1.2, 3.0, 3.2])
+    return 4.0 - (a * np.exp(-(A * (X[:, None, :] - P) ** 2).sum(-1))).sum(-1)
+
+
+@pytest.mark.parametrize(
+    ("cost", "d", "n_lf", "n_hf", "rep"), [(_lf_cost, 6, 26, 2, 0), (_hartmann3_cost, 3, 14, 3, 2)]
+)
+def test_nargp_keeps_the_lf_map_when_few_hf_points_double_the_cost(cost, d, n_lf, n_hf, rep) -> None:
+    # HF = 2·LF + a small bias on a small LF set: with no prior on k_ρ·k_f's variance these two
+    # fits (of 486 in a sweep over six functions) put 13× / 9× the LF variance there and the HF
+    # mean lost the LF map (rank 0.57 / 0.61)
+    X_lf = np.random.default_rng(100 + n_lf).random((n_lf, d))
+    X_test = np.random.default_rng(9).random((400, d))
+    spread = cost(X_test).std()
+    X_hf = np.random.default_rng([rep, n_hf, 7]).random((n_hf, d))
+    Y_hf = 2.0 * cost(X_hf) + 0.05 * spread * (1.0 + X_hf[:, 0])
+    model = fit_model("nargp", X_lf, cost(X_lf), X_hf, Y_hf, seed=rep)
+    with torch.no_grad():
+        hf = model.posterior(torch.tensor(X_test))
+        lf = model.lf.posterior(torch.tensor(X_test))
+    rank = spearmanr(hf.mean.squeeze(-1).numpy(), lf.mean.squeeze(-1).numpy())[0]
+    assert rank >= 0.7, rank
+    assert float(hf.variance.sqrt().median()) >= 0.1 * 2.0 * spread
+
+
 def _prior_types(model: torch.nn.Module, on: str = "") -> set[str]:
     """Types of the priors whose name contains ``on`` (all priors by default)."""
     return {

@@ -26,6 +26,15 @@ Fit in two steps, as in the paper: the LF GP (an SFGP on the LF data), then the 
   or a δ at ℓ = 39 made the posterior std collapse to ~5 % of the cost's spread. Against Emukit
   (median RMSE ratio, designs 0–4 / held-out 5–9) this took Currin from 1.18 / 0.80 to
   0.88 / 0.56, Park 2.22 / 1.26 → 0.94 / 0.27, Borehole 0.79 / 0.71 → 0.21 / 0.05.
+- ``"auto"``: k_ρ·k_f's variance ~ Gamma(2, 1) (``RHO_F_VARIANCE_PRIOR``), the one HF variance
+  that had no prior. Without it, on small LF sets (14 points in 3-D, 26 in 6-D) 2-3 HF points at
+  twice the LF cost put 9-13× the LF variance into the nonlinear part and the HF mean lost the LF
+  map (rank correlation 0.57-0.61; 2 of 486 probe fits over six functions, HF = a·LF + bias with
+  a ∈ {0.5, 1, 2}, 1-3 HF points, 4·d-20·d LF points; 0 of 486 with the prior). Its cost against
+  Emukit (median ratio, designs 0–4 / 5–9 / 10–19 / 20–29): Currin 0.88 / 0.56 / 0.81 / 0.99 →
+  0.89 / 0.62 / 0.82 / 0.98, Park 0.94 / 0.27 / 0.43 / 0.36 → 0.97 / 0.29 / 0.56 / 0.41,
+  Borehole 0.21 / 0.05 / 0.14 / 0.10 → 0.21 / 0.07 / 0.16 / 0.11. Gamma(2, 0.5) cost the same
+  and left one fit at rank 0.71.
 
 Prediction propagates LF uncertainty: f_s = μ_L(x) + σ_L(x)·z_s with FIXED quasi-random normal
 draws z_s (scrambled Sobol, seeded at fit time, so the posterior is a deterministic, smooth
@@ -86,6 +95,8 @@ RHO_LOC_SHIFT = 2.0
 F_LOC_SHIFT = 1.0
 ARD_MIN_POINTS_PER_DIM = 3  # the HF GP's x-kernels get one lengthscale per input from 3·d points
 OFFSET_STD = 3.0  # prior="auto": std of the HF offset b, in LF standard deviations (near-flat)
+# prior="auto": Gamma(shape, rate) on k_ρ·k_f's variance (mode 1, mean 2, LF-standardised scale)
+RHO_F_VARIANCE_PRIOR = (2.0, 1.0)
 
 
 class LFTrend:
@@ -207,21 +218,23 @@ def build_hf_gp(
     # identify d of them
     ard = prior == "paper" or X_aug.shape[0] >= ARD_MIN_POINTS_PER_DIM * d
     k_rho = matern_ard(d, active_dims=x_dims, lengthscale_prior=rho_ls, ard=ard)
-    k_rho_f = scaled(k_rho * matern_ard(1, active_dims=(d,), lengthscale_prior=f_ls))
+    rho_f = k_rho * matern_ard(1, active_dims=(d,), lengthscale_prior=f_ls)
     delta_max = None if prior == "paper" else math.sqrt(d)
     delta_x = matern_ard(
         d, active_dims=x_dims, lengthscale_prior=delta_ls, ard=ard, max_lengthscale=delta_max
     )
     likelihood = GaussianLikelihood(noise_constraint=noise_interval(noise_bounds)).to(X_aug)
     if prior == "paper":  # constant mean, the HF data's own scale
-        covar, mean, outcome = k_rho_f + scaled(delta_x, 0.1), None, Standardize(m=1)
+        covar, mean, outcome = scaled(rho_f) + scaled(delta_x, 0.1), None, Standardize(m=1)
     else:
-        var_a, var_b = DELTA_VARIANCE_PRIOR
-        k_delta = scaled(delta_x, (var_a - 1.0) / var_b, GammaPrior(var_a, var_b))
         centre, scale = lf_scale
         trend = LFTrend(f_span / scale, (f_lo - centre) / scale)
         rho_m, rho_s = HF_RHO_PRIOR
-        covar = k_rho_f + k_delta + TrendKernel(trend, rho_s, OFFSET_STD)
+        covar = (
+            _gamma_scaled(rho_f, RHO_F_VARIANCE_PRIOR)
+            + _gamma_scaled(delta_x, DELTA_VARIANCE_PRIOR)
+            + TrendKernel(trend, rho_s, OFFSET_STD)
+        )
         mean, outcome = TrendMean(trend, rho_m), FixedStandardize(*lf_scale)
     return SingleTaskGP(
         X_aug,
@@ -231,6 +244,12 @@ def build_hf_gp(
         mean_module=mean,
         outcome_transform=outcome,
     )
+
+
+def _gamma_scaled(kernel: Kernel, params: tuple[float, float]) -> Kernel:
+    """``kernel`` with a signal variance under Gamma(shape, rate), started at its mode."""
+    a, b = params
+    return scaled(kernel, (a - 1.0) / b, GammaPrior(a, b))
 
 
 def _perturb(hf: SingleTaskGP, gen: torch.Generator) -> None:
