@@ -34,7 +34,8 @@ Fit in two steps, as in the paper: the LF GP (an SFGP on the LF data), then the 
   Emukit (median ratio, designs 0–4 / 5–9 / 10–19 / 20–29): Currin 0.88 / 0.56 / 0.81 / 0.99 →
   0.89 / 0.62 / 0.82 / 0.98, Park 0.94 / 0.27 / 0.43 / 0.36 → 0.97 / 0.29 / 0.56 / 0.41,
   Borehole 0.21 / 0.05 / 0.14 / 0.10 → 0.21 / 0.07 / 0.16 / 0.11. Gamma(2, 0.5) cost the same
-  and left one fit at rank 0.71.
+  and left one fit at rank 0.71. NARGP-BO on study1 (10 trials, one machine): regret after 5 /
+  10 / 20 laps 0.065 / 0.048 / 0.035 → 0.080 / 0.051 / 0.031, failed proposals 40 → 35.
 
 Prediction propagates LF uncertainty: f_s = μ_L(x) + σ_L(x)·z_s with FIXED quasi-random normal
 draws z_s (scrambled Sobol, seeded at fit time, so the posterior is a deterministic, smooth
