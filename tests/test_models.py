@@ -8,7 +8,7 @@ import torch
 from scipy.stats import qmc, spearmanr
 
 from tuner.models import fit_model
-from tuner.models._common import DELTA_VARIANCE_PRIOR
+from tuner.models._common import DELTA_VARIANCE_PRIOR, gamma_mode
 from tuner.models.ar1 import (
     AR1GP,
     DELTA_VARIANCE_FLOOR,
@@ -198,14 +198,19 @@ def test_ar1_refines_jointly_when_the_lf_set_is_too_small_to_stand_alone(monkeyp
     assert sum(a for a, _ in refined) <= 0.9 * sum(b for b, _ in alone), (refined, alone)
 
 
+def _currin_design(seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """12 LF and 5 HF inputs of bench/emukit_compare.py's Currin design ``seed``."""
+    rng = np.random.default_rng([seed, 2, 12])
+    return rng.random((12, 2)), rng.random((5, 2))
+
+
 def test_refined_ar1_reads_rho_from_the_outputs_level() -> None:
     # Currin's LF map is a local average of its HF one (ρ = 1, δ ≈ 0 in raw units). From 12 LF
     # and 5 HF points the shape alone put ρ anywhere in 0.73-1.10 (the HF stage's estimates
     # here); a zero mean in raw units lets the HF data's level tell ρ, as Emukit's ML (0.97-1.02
     # on these designs) does, and the empirical δ prior lets the HF points read as LF data.
     for seed in range(10, 15):
-        rng = np.random.default_rng([seed, 2, 12])  # bench/emukit_compare.py's designs
-        X_lf, X_hf = rng.random((12, 2)), rng.random((5, 2))
+        X_lf, X_hf = _currin_design(seed)
         model = fit_model("ar1", X_lf, CURRIN.low(X_lf), X_hf, CURRIN.high(X_hf), seed=0)
         variances = model.covar_module.outputscales.detach()
         assert model.refined and isinstance(model.mean_module, RawZeroMean), seed
@@ -217,8 +222,7 @@ def test_refined_ar1_does_not_read_an_hf_offset_as_rho() -> None:
     # HF = Currin's HF map + 10: the levels no longer say ρ (raw zero mean alone put ρ at 1.93
     # on design 11). The free constants win the penalised evidence and ρ stays near the shape's 1.
     for seed in range(10, 15):
-        rng = np.random.default_rng([seed, 2, 12])
-        X_lf, X_hf = rng.random((12, 2)), rng.random((5, 2))
+        X_lf, X_hf = _currin_design(seed)
         model = fit_model("ar1", X_lf, CURRIN.low(X_lf), X_hf, CURRIN.high(X_hf) + 10.0, seed=0)
         assert isinstance(model.mean_module, FidelityConstantMean), seed
         assert abs(model.rho - 1.0) <= 0.3, (seed, model.rho)
@@ -227,9 +231,9 @@ def test_refined_ar1_does_not_read_an_hf_offset_as_rho() -> None:
 def test_the_empirical_delta_prior_is_bounded_by_the_data() -> None:
     mu = torch.tensor([0.0, 1.0, -1.0, 0.5])
     a, b = empirical_delta_variance_prior(mu + torch.tensor([0.2, -0.2, 0.2, -0.2]), mu)
-    assert (a - 1.0) / b == pytest.approx(0.04)  # the mode: the mean squared departure
+    assert gamma_mode(a, b) == pytest.approx(0.04)  # the mean squared departure
     a, b = empirical_delta_variance_prior(mu.clone(), mu)  # HF = LF exactly: the floor
-    assert (a - 1.0) / b == pytest.approx(DELTA_VARIANCE_FLOOR)
+    assert gamma_mode(a, b) == pytest.approx(DELTA_VARIANCE_FLOOR)
     # two points bound nothing (a pair of failed laps at one cost): the fixed prior
     assert empirical_delta_variance_prior(mu[:2] + 1.0, mu[:2]) == DELTA_VARIANCE_PRIOR
 
@@ -252,6 +256,16 @@ def _lf_cost(X: np.ndarray) -> np.ndarray:
     return 0.1 + ((X - 0.35) ** 2 * w).sum(-1) + 0.05 * np.sin(5.0 * X[:, 0] + 3.0 * X[:, 2])
 
 
+def _against_the_lf_map(model: torch.nn.Module, X_test: torch.Tensor) -> tuple[float, float]:
+    """(Spearman rank of the HF posterior mean against the model's LF one, median HF std) on
+    X_test: how much of the LF map a few HF points left standing."""
+    with torch.no_grad():
+        hf = model.posterior(X_test)
+        lf = model.posterior(X_test, fidelity=0.0) if isinstance(model, AR1GP) else model.lf.posterior(X_test)
+    rank = spearmanr(hf.mean.squeeze(-1).numpy(), lf.mean.squeeze(-1).numpy())[0]
+    return float(rank), float(hf.variance.sqrt().median())
+
+
 @pytest.mark.parametrize(
     ("kind", "n_lf"), [("ar1", 64), ("ar1", 32), ("nargp", 64)]  # AR1 at 32 < 10·d: refined too
 )
@@ -268,11 +282,7 @@ def test_few_hf_points_keep_the_lf_structure(kind: str, n_lf: int, scale: float,
         X_hf = np.random.default_rng([rep, n_hf]).random((n_hf, 6))
         Y_hf = scale * _lf_cost(X_hf) + bias(X_hf)
         model = fit_model(kind, X_lf, _lf_cost(X_lf), X_hf, Y_hf, seed=rep)
-        with torch.no_grad():
-            hf = model.posterior(X_test)
-            lf = model.posterior(X_test, fidelity=0.0) if kind == "ar1" else model.lf.posterior(X_test)
-        rank = spearmanr(hf.mean.squeeze(-1).numpy(), lf.mean.squeeze(-1).numpy())[0]
-        sd = float(hf.variance.sqrt().median())
+        rank, sd = _against_the_lf_map(model, X_test)
         if kind == "ar1":
             assert model.rho > 0, (rep, model.rho)
         assert rank >= 0.7, (rep, rank)
@@ -303,12 +313,9 @@ def test_nargp_keeps_the_lf_map_when_few_hf_points_double_the_cost(cost, d, n_lf
     X_hf = np.random.default_rng([rep, n_hf, 7]).random((n_hf, d))
     Y_hf = 2.0 * cost(X_hf) + 0.05 * spread * (1.0 + X_hf[:, 0])
     model = fit_model("nargp", X_lf, cost(X_lf), X_hf, Y_hf, seed=rep)
-    with torch.no_grad():
-        hf = model.posterior(torch.tensor(X_test))
-        lf = model.lf.posterior(torch.tensor(X_test))
-    rank = spearmanr(hf.mean.squeeze(-1).numpy(), lf.mean.squeeze(-1).numpy())[0]
+    rank, sd = _against_the_lf_map(model, torch.tensor(X_test))
     assert rank >= 0.7, rank
-    assert float(hf.variance.sqrt().median()) >= 0.1 * 2.0 * spread
+    assert sd >= 0.1 * 2.0 * spread, sd
 
 
 def _prior_types(model: torch.nn.Module, on: str = "") -> set[str]:

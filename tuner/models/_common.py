@@ -123,11 +123,16 @@ def lengthscale_prior_for(prior: str, d: int) -> Prior:
     return LogNormalPrior(dim_scaled_loc(d), DIM_SCALED_SCALE)
 
 
+def gamma_mode(a: float, b: float) -> float:
+    """Mode of Gamma(shape a ≥ 1, rate b): where fits start a Gamma-priored hyperparameter."""
+    return (a - 1.0) / b
+
+
 def prior_mode(p: Prior) -> float:
-    """Mode of a Gamma or LogNormal lengthscale prior (where fits start)."""
+    """Mode of a Gamma or LogNormal lengthscale prior (where fits start), at least 0.1 for a
+    Gamma."""
     if isinstance(p, GammaPrior):
-        a, b = float(p.concentration), float(p.rate)
-        return max((a - 1.0) / b, 0.1)
+        return max(gamma_mode(float(p.concentration), float(p.rate)), 0.1)
     if isinstance(p, LogNormalPrior):
         loc, scale = float(p.loc), float(p.scale)
         return math.exp(loc - scale**2)

@@ -106,6 +106,7 @@ from tuner.models._common import (
     check_prior,
     dim_scaled_loc,
     fit_with_restarts,
+    gamma_mode,
     lengthscale_prior_for,
     noise_interval,
     prior_mode,
@@ -171,7 +172,7 @@ class AR1Kernel(Kernel):
         self.register_parameter("rho", torch.nn.Parameter(torch.tensor(1.0, dtype=DTYPE)))
         if rho_prior is not None:
             self.register_prior("rho_prior", NormalPrior(*rho_prior), lambda m: m.rho)
-        self.lengthscales = torch.full((2, d), (a - 1.0) / b, dtype=DTYPE)  # prior mode
+        self.lengthscales = torch.full((2, d), gamma_mode(a, b), dtype=DTYPE)
         self.outputscales = torch.tensor([1.0, 0.1], dtype=DTYPE)
 
     @property
@@ -460,7 +461,7 @@ def _from_stages(
     if raw_zero:
         a, b = delta_prior
         lf_var = lf_var + (c_lf + model.mean_module.offset) ** 2
-        delta_var = delta_var.clamp(max=(a - 1.0) / b)
+        delta_var = delta_var.clamp(max=gamma_mode(a, b))
     else:
         model.mean_module.constants.data = torch.tensor(
             [c_lf, hf["rho"] * c_lf + hf["beta"]], dtype=DTYPE
@@ -486,7 +487,7 @@ def empirical_delta_variance_prior(y: Tensor, mu: Tensor) -> tuple[float, float]
     if y.shape[0] < EMPIRICAL_DELTA_MIN_HF:
         return DELTA_VARIANCE_PRIOR
     mode = max(float((y - mu).pow(2).mean()), DELTA_VARIANCE_FLOOR)
-    return EMPIRICAL_DELTA_SHAPE, (EMPIRICAL_DELTA_SHAPE - 1.0) / mode
+    return EMPIRICAL_DELTA_SHAPE, (EMPIRICAL_DELTA_SHAPE - 1.0) / mode  # the rate with that mode
 
 
 def _fit_hf_stage(
@@ -570,7 +571,7 @@ def _hf_starts(
     """Prior modes with ρ = 1; with ≥ 3 HF points also ρ from regressing y on μ_L; then random."""
     mode_ls = math.log(prior_mode(ls_prior))
     a, b = float(var_prior.concentration), float(var_prior.rate)
-    mode_s2 = math.log(max((a - 1.0) / b, 1e-3))
+    mode_s2 = math.log(max(gamma_mode(a, b), 1e-3))
     base = np.concatenate([[1.0, mode_s2], np.full(d, mode_ls), [0.0]])
     starts = [base]
     n = y.shape[0]

@@ -79,6 +79,7 @@ from tuner.models._common import (
     check_prior,
     dim_scaled_loc,
     fit_with_restarts,
+    gamma_mode,
     matern_ard,
     noise_interval,
     sample_lengthscales,
@@ -250,7 +251,7 @@ def build_hf_gp(
 def _gamma_scaled(kernel: Kernel, params: tuple[float, float]) -> Kernel:
     """``kernel`` with a signal variance under Gamma(shape, rate), started at its mode."""
     a, b = params
-    return scaled(kernel, (a - 1.0) / b, GammaPrior(a, b))
+    return scaled(kernel, gamma_mode(a, b), GammaPrior(a, b))
 
 
 def _perturb(hf: SingleTaskGP, gen: torch.Generator) -> None:
