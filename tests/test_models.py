@@ -318,6 +318,30 @@ def test_nargp_keeps_the_lf_map_when_few_hf_points_double_the_cost(cost, d, n_lf
     assert sd >= 0.1 * 2.0 * spread, sd
 
 
+@pytest.mark.parametrize("kind", ["ar1", "nargp"])
+@pytest.mark.parametrize(
+    ("cost", "d", "n_lf", "n_hf", "rep"),
+    [(_hartmann3_cost, 3, 14, 1, 1), (CURRIN.low, 2, 10, 2, 0), (_lf_cost, 6, 62, 2, 0)],
+)
+def test_hf_points_at_five_times_the_lf_cost_do_not_turn_the_lf_map(kind, cost, d, n_lf, n_hf,
+                                                                   rep) -> None:
+    # HF = 5·LF + a bias puts the HF points 5-20 LF standard deviations above the LF data. With
+    # NARGP's offset b ~ N(0, 3²) that level went into the local k_ρ·k_f term instead and the HF
+    # mean ran against the LF one: rank −0.78 from ONE point on Hartmann-3, 0.52 and 0.62 here
+    X_lf = np.random.default_rng([n_lf, d, 5]).random((n_lf, d))
+    X_test = np.random.default_rng(9).random((400, d))
+    spread = cost(X_test).std()
+    X_hf = np.random.default_rng([rep, n_hf, d, 11]).random((n_hf, d))
+    Y_hf = 5.0 * cost(X_hf) + 0.2 * spread * (1.0 + X_hf[:, 0])
+    model = fit_model(kind, X_lf, cost(X_lf), X_hf, Y_hf, seed=rep)
+    rank, sd = _against_the_lf_map(model, torch.tensor(X_test))
+    if kind == "ar1":
+        assert model.rho > 0, model.rho
+    assert rank >= 0.7, rank
+    # one point cannot tell the scale is 5×: not collapsed means on the LF map's own scale
+    assert sd >= 0.1 * spread, sd
+
+
 def _prior_types(model: torch.nn.Module, on: str = "") -> set[str]:
     """Types of the priors whose name contains ``on`` (all priors by default)."""
     return {

@@ -17,7 +17,7 @@ Fit in two steps, as in the paper: the LF GP (an SFGP on the LF data), then the 
   per-process memoised one that AR1 uses.
 - ``"auto"`` also gives the HF GP an AR1 part, ρ·u(x) + b with u the LF value on the LF data's
   standardised scale, integrated out rather than fitted (``TrendKernel``): ρ ~ N(1, 0.5²) as in
-  AR1's HF stage, b ~ N(0, 3²) LF standard deviations, and k_δ's variance ~ Gamma(3, 6) (AR1's
+  AR1's HF stage, b ~ N(0, 30²) LF standard deviations (near-flat, below), and k_δ's variance ~ Gamma(3, 6) (AR1's
   prior). The HF outputs are standardised with the LF data's centre and scale, and δ is no
   longer than the cube's diagonal √d (longer, δ is a constant, which b already is). Why
   (issue 12, measured): with a constant mean, 5 HF points cannot teach z(f) and the prediction
@@ -36,6 +36,20 @@ Fit in two steps, as in the paper: the LF GP (an SFGP on the LF data), then the 
   Borehole 0.21 / 0.05 / 0.14 / 0.10 → 0.21 / 0.07 / 0.16 / 0.11. Gamma(2, 0.5) cost the same
   and left one fit at rank 0.71. NARGP-BO on study1 (10 trials, one machine): regret after 5 /
   10 / 20 laps 0.065 / 0.048 / 0.035 → 0.080 / 0.051 / 0.031, failed proposals 40 → 35.
+- ``"auto"``: the offset b is near-flat, N(0, 30²) LF standard deviations (``OFFSET_STD``), as
+  AR1's HF stage integrates its β under a flat prior. With N(0, 3²), HF points at 3-5× the LF
+  cost (5-20 LF standard deviations above the LF data) could not go into b; the local k_ρ·k_f
+  term took the level and the HF mean ran against the LF map: 11 of 432 probe fits (six
+  functions, 4·d + 2 or 10·d + 2 LF points, a ∈ {0.2, 3, 5}, bias 20 % of the spread varying or
+  100 % constant, 1-3 HF points), among them a rank of −0.78 from ONE HF point on Hartmann-3.
+  With N(0, 30²): 4 of 432 (10² and 100² gave the same on a subset), all Forrester with 6 LF
+  and 3 HF points, where the HF data contradict the LF GP that 6 points leave wrong and the HF
+  mean follows the HF truth (rank 0.71-0.90) rather than it (0.18-0.54); at a ∈ {0.5, 1, 2}
+  (bias 5 %) both priors fail 2 of 216, that Forrester design again. AR1 failed none of the
+  432. Against Emukit it moved no median ratio by more than 0.004; NARGP-BO (one machine)
+  after 5 / 10 / 20 laps: study1 0.080 / 0.051 / 0.031 → 0.080 / 0.049 / 0.033, study2 0.036 /
+  0.033 / 0.030 → 0.035 / 0.032 / 0.028, study3 0.031 / 0.029 / 0.028 → 0.036 / 0.028 / 0.027;
+  failed proposals 81 → 90 of 540.
 
 Prediction propagates LF uncertainty: f_s = μ_L(x) + σ_L(x)·z_s with FIXED quasi-random normal
 draws z_s (scrambled Sobol, seeded at fit time, so the posterior is a deterministic, smooth
@@ -96,7 +110,7 @@ RHO_LENGTHSCALE_PRIOR = (3.0, 2.0)  # prior="paper"
 RHO_LOC_SHIFT = 2.0
 F_LOC_SHIFT = 1.0
 ARD_MIN_POINTS_PER_DIM = 3  # the HF GP's x-kernels get one lengthscale per input from 3·d points
-OFFSET_STD = 3.0  # prior="auto": std of the HF offset b, in LF standard deviations (near-flat)
+OFFSET_STD = 30.0  # prior="auto": std of the HF offset b, in LF standard deviations (near-flat)
 # prior="auto": Gamma(shape, rate) on k_ρ·k_f's variance (mode 1, mean 2, LF-standardised scale)
 RHO_F_VARIANCE_PRIOR = (2.0, 1.0)
 
