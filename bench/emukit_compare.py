@@ -131,6 +131,27 @@ def tuner_rmse(fn, X_lf, X_hf, X_test, opts: dict) -> dict[str, float]:
     return out
 
 
+def _sizes(text: str) -> dict[str, tuple[int, int]]:
+    """``--sizes currin=20x8,park=60x10``: other (n_LF, n_HF) than ``CASES`` for those functions."""
+    sizes = {}
+    for item in filter(None, text.split(",")):
+        try:
+            name, nm = item.split("=")
+            n_lf, n_hf = (int(v) for v in nm.lower().split("x"))
+        except ValueError:
+            raise SystemExit(f"--sizes: give name=NLFxNHF, e.g. currin=20x8, got {item!r}") from None
+        if name not in CASES or n_lf < 1 or n_hf < 1:
+            raise SystemExit(f"--sizes: {item!r}: the function must be one of {', '.join(CASES)} "
+                             "and both sizes positive")
+        sizes[name] = (n_lf, n_hf)
+    return sizes
+
+
+def cache_key(name: str, sizes: tuple[int, int], s: int) -> str:
+    """Emukit cache key: ``name/seed`` at the default sizes, ``name/NLFxNHF/seed`` otherwise."""
+    return f"{name}/{s}" if sizes == CASES[name] else f"{name}/{sizes[0]}x{sizes[1]}/{s}"
+
+
 def _design_seeds(text: str) -> list[int]:
     try:
         if "-" in text:
@@ -161,9 +182,13 @@ def main() -> int:
                     "were chosen on 0-4, NARGP's and AR1's refinement looking at 0-9; 10-19 were "
                     "first run after those choices; the refinement's mean and δ prior were chosen "
                     "on 0-19, with 20-29 seen for three variants)")
+    ap.add_argument("--sizes", default="",
+                    help="other LF x HF sizes than the defaults (" + ", ".join(
+                        f"{k}={a}x{b}" for k, (a, b) in CASES.items()) + "), e.g. currin=20x8")
     ap.add_argument("--out", default=str(HERE / "results" / "emukit_compare.json"))
     args = ap.parse_args()
     designs = _design_seeds(args.designs)
+    sizes = {**CASES, **_sizes(args.sizes)}
     if args.site not in sys.path:
         sys.path.append(args.site)  # after the running environment's own packages
     import torch
@@ -179,12 +204,12 @@ def main() -> int:
     cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
     rows: dict = {}
     for name in args.cases.split(","):
-        (n_lf, n_hf), fn = CASES[name], TEST_FUNCTIONS[name]
+        (n_lf, n_hf), fn = sizes[name], TEST_FUNCTIONS[name]
         X_test = test_points(fn.d)
         per_design = []
         for s in designs:
             X_lf, X_hf = design(fn, n_lf, n_hf, s)
-            key = f"{name}/{s}"
+            key = cache_key(name, (n_lf, n_hf), s)
             if key not in cache:
                 if args.tuner_only:
                     raise SystemExit(f"no cached Emukit result for {key}: run without --tuner-only")
@@ -209,7 +234,8 @@ def main() -> int:
         "designs": designs,
         "tuner_opts": opts,
         "command": "PYTHONPATH=. /work/emukit-venv/bin/python bench/emukit_compare.py"
-                   + (f" --designs {args.designs}" if args.designs != DEFAULT_DESIGNS else ""),
+                   + (f" --designs {args.designs}" if args.designs != DEFAULT_DESIGNS else "")
+                   + (f" --sizes {args.sizes}" if args.sizes else ""),
         "median_ratio": {n: r["median_ratio"] for n, r in rows.items()},
         "goal": "every median ratio <= 1.0",
         "met": all(v <= 1.0 for r in rows.values() for v in r["median_ratio"].values()),
