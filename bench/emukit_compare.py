@@ -136,8 +136,8 @@ def _sizes(text: str) -> dict[str, tuple[int, int]]:
     sizes = {}
     for item in filter(None, text.split(",")):
         try:
-            name, nm = item.split("=")
-            n_lf, n_hf = (int(v) for v in nm.lower().split("x"))
+            name, counts = item.split("=")
+            n_lf, n_hf = (int(v) for v in counts.lower().split("x"))
         except ValueError:
             raise SystemExit(f"--sizes: give name=NLFxNHF, e.g. currin=20x8, got {item!r}") from None
         if name not in CASES or n_lf < 1 or n_hf < 1:

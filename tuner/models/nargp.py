@@ -17,10 +17,10 @@ Fit in two steps, as in the paper: the LF GP (an SFGP on the LF data), then the 
   per-process memoised one that AR1 uses.
 - ``"auto"`` also gives the HF GP an AR1 part, ρ·u(x) + b with u the LF value on the LF data's
   standardised scale, integrated out rather than fitted (``TrendKernel``): ρ ~ N(1, 0.5²) as in
-  AR1's HF stage, b ~ N(0, 30²) LF standard deviations (near-flat, below), and k_δ's variance ~ Gamma(3, 6) (AR1's
-  prior). The HF outputs are standardised with the LF data's centre and scale, and δ is no
-  longer than the cube's diagonal √d (longer, δ is a constant, which b already is). Why
-  (issue 12, measured): with a constant mean, 5 HF points cannot teach z(f) and the prediction
+  AR1's HF stage, b ~ N(0, 30²) LF standard deviations (near-flat, see below), and k_δ's
+  variance ~ Gamma(3, 6) (AR1's prior). The HF outputs are standardised with the LF data's
+  centre and scale, and δ is no longer than the cube's diagonal √d (longer, δ is a constant,
+  which b already is). Why (issue 12, measured): with a constant mean, 5 HF points cannot teach z(f) and the prediction
   fell back to the HF mean between them; a fitted linear mean took the data and δ collapsed
   (variance 0.002, lengthscale 0.13); with 3 HF points of similar cost, the HF data's own scale
   or a δ at ℓ = 39 made the posterior std collapse to ~5 % of the cost's spread. Against Emukit
