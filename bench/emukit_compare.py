@@ -37,7 +37,11 @@ from pathlib import Path
 
 import numpy as np
 
-CASES = {"currin": (12, 5), "park": (30, 5), "borehole": (60, 5)}
+CASES = {"currin": (12, 5), "park": (30, 5), "borehole": (60, 5)}  # issue 12's three (default)
+# also available with --cases: Forrester at the sizes of Emukit's multi-fidelity tutorial (there
+# the HF inputs are a subset of the LF ones; here, as for the others, drawn independently)
+OTHER_CASES = {"forrester": (12, 6)}
+ALL_CASES = {**CASES, **OTHER_CASES}
 N_DESIGNS, N_TEST = 5, 1000
 DEFAULT_DESIGNS = f"0-{N_DESIGNS - 1}"
 NOISE = 1e-5  # Emukit's fixed noise variance, relative to each fidelity's data variance
@@ -140,8 +144,8 @@ def _sizes(text: str) -> dict[str, tuple[int, int]]:
             n_lf, n_hf = (int(v) for v in counts.lower().split("x"))
         except ValueError:
             raise SystemExit(f"--sizes: give name=NLFxNHF, e.g. currin=20x8, got {item!r}") from None
-        if name not in CASES or n_lf < 1 or n_hf < 1:
-            raise SystemExit(f"--sizes: {item!r}: the function must be one of {', '.join(CASES)} "
+        if name not in ALL_CASES or n_lf < 1 or n_hf < 1:
+            raise SystemExit(f"--sizes: {item!r}: the function must be one of {', '.join(ALL_CASES)} "
                              "and both sizes positive")
         sizes[name] = (n_lf, n_hf)
     return sizes
@@ -149,7 +153,7 @@ def _sizes(text: str) -> dict[str, tuple[int, int]]:
 
 def cache_key(name: str, sizes: tuple[int, int], s: int) -> str:
     """Emukit cache key: ``name/seed`` at the default sizes, ``name/NLFxNHF/seed`` otherwise."""
-    return f"{name}/{s}" if sizes == CASES[name] else f"{name}/{sizes[0]}x{sizes[1]}/{s}"
+    return f"{name}/{s}" if sizes == ALL_CASES[name] else f"{name}/{sizes[0]}x{sizes[1]}/{s}"
 
 
 def _design_seeds(text: str) -> list[int]:
@@ -176,7 +180,8 @@ def main() -> int:
                     help="Emukit's models on standardised outputs vs on raw ones → "
                     "bench/results/emukit_controls.json (no tuner models)")
     ap.add_argument("--opts", default="{}", help="JSON dict of fit_model options, e.g. '{\"prior\": \"paper\"}'")
-    ap.add_argument("--cases", default=",".join(CASES), help="comma-separated functions")
+    ap.add_argument("--cases", default=",".join(CASES),
+                    help=f"comma-separated functions of {', '.join(ALL_CASES)} (default %(default)s)")
     ap.add_argument("--designs", default=DEFAULT_DESIGNS,
                     help="design seeds, 'a-b' or comma-separated (default %(default)s; SFGP's defaults "
                     "were chosen on 0-4, NARGP's and AR1's refinement looking at 0-9; 10-19 were "
@@ -184,11 +189,14 @@ def main() -> int:
                     "on 0-19, with 20-29 seen for three variants)")
     ap.add_argument("--sizes", default="",
                     help="other LF x HF sizes than the defaults (" + ", ".join(
-                        f"{k}={a}x{b}" for k, (a, b) in CASES.items()) + "), e.g. currin=20x8")
+                        f"{k}={a}x{b}" for k, (a, b) in ALL_CASES.items()) + "), e.g. currin=20x8")
     ap.add_argument("--out", default=str(HERE / "results" / "emukit_compare.json"))
     args = ap.parse_args()
     designs = _design_seeds(args.designs)
-    sizes = {**CASES, **_sizes(args.sizes)}
+    sizes = {**ALL_CASES, **_sizes(args.sizes)}
+    unknown = [c for c in args.cases.split(",") if c not in ALL_CASES]
+    if unknown:
+        raise SystemExit(f"--cases: unknown {', '.join(unknown)}; choose from {', '.join(ALL_CASES)}")
     if args.site not in sys.path:
         sys.path.append(args.site)  # after the running environment's own packages
     import torch
@@ -235,6 +243,7 @@ def main() -> int:
         "tuner_opts": opts,
         "command": "PYTHONPATH=. /work/emukit-venv/bin/python bench/emukit_compare.py"
                    + (f" --designs {args.designs}" if args.designs != DEFAULT_DESIGNS else "")
+                   + (f" --cases {args.cases}" if args.cases != ",".join(CASES) else "")
                    + (f" --sizes {args.sizes}" if args.sizes else ""),
         "median_ratio": {n: r["median_ratio"] for n, r in rows.items()},
         "goal": "every median ratio <= 1.0",
