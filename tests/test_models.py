@@ -179,15 +179,11 @@ def test_ar1_refines_jointly_when_the_lf_set_is_too_small_to_stand_alone(monkeyp
     from tuner.models import ar1
 
     X_test = np.random.default_rng([1000, 2]).random((1000, 2))
-    y_test = CURRIN.high(X_test)
 
     def rmse(seed: int) -> tuple[float, bool]:
-        rng = np.random.default_rng([seed, 2, 12])  # bench/emukit_compare.py's designs
-        X_lf, X_hf = rng.random((12, 2)), rng.random((5, 2))
+        X_lf, X_hf = _currin_design(seed)
         model = fit_model("ar1", X_lf, CURRIN.low(X_lf), X_hf, CURRIN.high(X_hf), seed=0)
-        with torch.no_grad():
-            pred = model.posterior(torch.tensor(X_test)).mean.squeeze(-1).numpy()
-        return float(np.sqrt(np.mean((pred - y_test) ** 2))), model.refined
+        return _hf_rmse(model, CURRIN, X_test), model.refined
 
     seeds = range(10, 15)  # designs first run after the refinement was chosen (on 0-9)
     refined = [rmse(s) for s in seeds]
@@ -198,10 +194,22 @@ def test_ar1_refines_jointly_when_the_lf_set_is_too_small_to_stand_alone(monkeyp
     assert sum(a for a, _ in refined) <= 0.9 * sum(b for b, _ in alone), (refined, alone)
 
 
+def _emukit_design(fn, n_lf: int, n_hf: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """LF and HF inputs of bench/emukit_compare.py's design ``seed`` of ``fn``."""
+    rng = np.random.default_rng([seed, fn.d, n_lf])
+    return rng.random((n_lf, fn.d)), rng.random((n_hf, fn.d))
+
+
 def _currin_design(seed: int) -> tuple[np.ndarray, np.ndarray]:
     """12 LF and 5 HF inputs of bench/emukit_compare.py's Currin design ``seed``."""
-    rng = np.random.default_rng([seed, 2, 12])
-    return rng.random((12, 2)), rng.random((5, 2))
+    return _emukit_design(CURRIN, 12, 5, seed)
+
+
+def _hf_rmse(model: torch.nn.Module, fn, X_test: np.ndarray) -> float:
+    """RMSE of the model's HF posterior mean against ``fn``'s HF map on X_test."""
+    with torch.no_grad():
+        pred = model.posterior(torch.tensor(X_test)).mean.squeeze(-1).numpy()
+    return float(np.sqrt(np.mean((pred - fn.high(X_test)) ** 2)))
 
 
 def test_refined_ar1_reads_rho_from_the_outputs_level() -> None:
@@ -369,3 +377,26 @@ def test_the_papers_settings_stay_selectable(kind: str) -> None:
         assert "LogNormalPrior" in _prior_types(auto)
     with pytest.raises(ValueError, match="unknown prior set"):
         fit_model(kind, X_lf, Y_lf, X_hf, Y_hf, prior="weak")
+
+
+def test_ar1_reads_an_hf_trend_as_a_trend_once_there_are_enough_hf_points(monkeypatch) -> None:
+    # Forrester at the sizes of Emukit's tutorial (12 LF, 6 HF points, not nested): HF = 2·LF −
+    # 20(x − 0.5) + 10. With a constant mean for δ the priors for alike fidelities held ρ at
+    # 1.0-1.6 and δ short and wiggly (RMSE 1.1-13.6× Emukit's); δ's linear trend, integrated out
+    # from 3·(d + 1) HF points, lets the HF data say ρ = 2.
+    from tuner.models import ar1
+
+    X_test = np.linspace(0.0, 1.0, 201)[:, None]
+
+    def fit(seed: int) -> tuple[float, float]:
+        X_lf, X_hf = _emukit_design(FORRESTER, 12, 6, seed)
+        model = fit_model("ar1", X_lf, FORRESTER.low(X_lf), X_hf, FORRESTER.high(X_hf), seed=0)
+        return model.rho, _hf_rmse(model, FORRESTER, X_test)
+
+    seeds = range(5)
+    trend = [fit(s) for s in seeds]
+    monkeypatch.setattr(ar1, "LINEAR_DELTA_MIN_HF_PER_COEF", 10**6)  # a constant δ mean
+    constant = [fit(s) for s in seeds]
+    assert sum(abs(rho - 2.0) < 0.3 for rho, _ in trend) >= 4, trend
+    ratios = [t / c for (_, t), (_, c) in zip(trend, constant)]
+    assert np.median(ratios) <= 0.6, ratios

@@ -13,6 +13,13 @@ one; two ways of fitting the hyperparameters (``prior=``):
 2. ρ, δ (variance, lengthscales) and the HF noise on the HF data given the LF posterior at the HF
    points — y_H ~ N(ρ·μ_L + β, ρ²·Σ_L + k_δ + σ²) — with β (δ's mean) integrated out under a flat
    prior (restricted likelihood). Matrices are n_HF × n_HF, so a handful of restarts is cheap.
+   From 3·(d + 1) HF points (``LINEAR_DELTA_MIN_HF_PER_COEF``) δ's mean is a linear trend
+   β₀ + βᵀx, integrated out the same way (Kennedy & O'Hagan's regression mean). On Forrester at
+   the sizes of Emukit's tutorial (12 LF, 6 HF; HF = 2·LF − 20(x − 0.5) + 10) a constant mean
+   left ρ at 1.0-1.6 under the priors for alike fidelities, with δ short and wiggly: RMSE ratio
+   to Emukit 1.75 (median of designs 0–9, up to 13.6); with the trend ρ ≈ 2 on 8 of 10 and
+   0.97 (0.51-1.97). Below the threshold the fit is bit for bit the one before: every default
+   Emukit case, and the tuning problem up to 20 HF laps (21 in 6-D).
 3. Only with fewer than 10·d LF points (``MIN_LF_PER_DIM``; the 10·d rule of computer
    experiments), where step 1 sees too few points to fix the LF kernel: a joint MAP refinement
    of all hyperparameters from steps 1–2, over LF + HF, each kept only if it raises the
@@ -124,6 +131,11 @@ JITTER = 1e-8
 # Below this many LF points per input the LF GP alone is poorly determined (the 10·d rule for
 # computer experiments, Loeppky, Sacks & Welch 2009), so the recursive fit is refined jointly.
 MIN_LF_PER_DIM = 10
+# From this many HF points per coefficient of a linear trend (d + 1 of them), δ's mean is the
+# trend β₀ + βᵀx (Kennedy & O'Hagan's regression mean h(x)ᵀβ), integrated out like β₀; below it
+# a constant: a trend fitted to fewer points takes what ρ and δ should explain (at 3·d on
+# Currin's 8 HF points in 2-D one of five designs went 1.00 → 1.12 against Emukit).
+LINEAR_DELTA_MIN_HF_PER_COEF = 3
 # The refinement's δ-variance prior (``empirical_delta_variance_prior``).
 EMPIRICAL_DELTA_SHAPE = 1.5
 EMPIRICAL_DELTA_MIN_HF = 3
@@ -248,15 +260,19 @@ class FidelityNoise(Noise):
 
 
 class FidelityConstantMean(Mean):
-    """A constant mean per fidelity: c_L for LF rows, c_H (= ρ c_L + E[δ]) for HF rows."""
+    """A constant mean per fidelity: c_L for LF rows, c_H (= ρ c_L + E[δ]) for HF rows, plus on
+    HF rows the fixed trend ``hf_slope``ᵀx of δ's linear mean (zero unless the HF stage fitted
+    one: ``LINEAR_DELTA_MIN_HF_PER_COEF``)."""
 
-    def __init__(self) -> None:
+    def __init__(self, d: int) -> None:
         super().__init__()
         self.register_parameter("constants", torch.nn.Parameter(torch.zeros(2, dtype=DTYPE)))
+        self.register_buffer("hf_slope", torch.zeros(d, dtype=DTYPE))
 
     def forward(self, x: Tensor) -> Tensor:
         fid = x[..., -1]
-        return self.constants[0] + (self.constants[1] - self.constants[0]) * fid
+        hf = self.constants[1] + x[..., :-1] @ self.hf_slope
+        return self.constants[0] + (hf - self.constants[0]) * fid
 
 
 class RawZeroMean(Mean):
@@ -307,7 +323,7 @@ class AR1GP(SingleTaskGP):
         kernel = AR1Kernel(d, rho_prior=rho_prior, lengthscale_prior=lengthscale_prior,
                            delta_variance_prior=delta_variance_prior)
         mean = (RawZeroMean(standardize[0] / standardize[1]) if raw_zero_mean
-                else FidelityConstantMean())
+                else FidelityConstantMean(d))
         super().__init__(
             X,
             Y,
@@ -466,6 +482,7 @@ def _from_stages(
         model.mean_module.constants.data = torch.tensor(
             [c_lf, hf["rho"] * c_lf + hf["beta"]], dtype=DTYPE
         )
+        model.mean_module.hf_slope.copy_(hf["slope"])
     k = model.covar_module
     k.lengthscales = torch.stack(
         [lf.covar_module.base_kernel.lengthscale.detach().reshape(d), hf["lengthscale"]]
@@ -506,7 +523,10 @@ def _fit_hf_stage(
     y ~ N(ρ·μ + β·1, ρ²·Σ + s²·K_δ + σ²·I) with μ, Σ the LF posterior at the HF points; β has a
     flat prior and is integrated out (restricted likelihood), so one HF point carries no
     information about ρ or s² and cannot drive them to 0. Cheap: matrices are n_HF × n_HF.
-    """
+    From ``LINEAR_DELTA_MIN_HF_PER_COEF``·(d + 1) HF points δ's mean is β₀ + βᵀx, integrated
+    the same way (H = [1, X]): an HF map that is ρ·LF plus a trend (Forrester's HF = 2·LF −
+    20x + 20) no longer has to be read as ρ ≈ 1 plus a short, wiggly δ. Returned: "beta" (β₀)
+    and "slope" (β, zeros without the trend)."""
     n = y.shape[0]
     ls_prior = LogNormalPrior(dim_scaled_loc(d) + DELTA_LOC_SHIFT, DIM_SCALED_SCALE)
     var_prior = GammaPrior(*DELTA_VARIANCE_PRIOR)
@@ -516,6 +536,8 @@ def _fit_hf_stage(
     r2 = _sq_dists(Xh)  # [d, n, n]
     ones = torch.ones(n, dtype=DTYPE)
     eye = torch.eye(n, dtype=DTYPE)
+    trend = n >= LINEAR_DELTA_MIN_HF_PER_COEF * (d + 1)
+    H = torch.cat([ones[:, None], Xh], -1)  # the trend's basis (used only if ``trend``)
 
     def unpack(p: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         rho, log_s2, log_ls, u = p[0], p[1], p[2 : 2 + d], p[2 + d]
@@ -526,11 +548,19 @@ def _fit_hf_stage(
         V = rho**2 * cov + s2 * _matern52(r2, ls) + (noise + JITTER) * eye
         L = torch.linalg.cholesky(V)
         a = y - rho * mu
-        Vi = torch.cholesky_solve(torch.stack([a, ones], -1), L)  # [n, 2]: V⁻¹a, V⁻¹1
-        s11 = ones @ Vi[:, 1]
-        beta = (ones @ Vi[:, 0]) / s11
-        quad = a @ Vi[:, 0] - beta**2 * s11  # (a − β1)ᵀ V⁻¹ (a − β1)
-        nll = 0.5 * (quad + 2.0 * torch.log(torch.diagonal(L)).sum() + torch.log(s11))
+        if trend:  # the general restricted likelihood; the branch below is its p = 1 case
+            Vi = torch.cholesky_solve(torch.cat([a[:, None], H], -1), L)  # V⁻¹a, V⁻¹H
+            HVH, HVa = H.T @ Vi[:, 1:], H.T @ Vi[:, 0]
+            beta = torch.linalg.solve(HVH, HVa)
+            quad = a @ Vi[:, 0] - beta @ HVa  # (a − Hβ)ᵀ V⁻¹ (a − Hβ)
+            log_det_h = torch.logdet(HVH)
+        else:  # written out so that fits below the threshold stay bit for bit as before
+            Vi = torch.cholesky_solve(torch.stack([a, ones], -1), L)  # [n, 2]: V⁻¹a, V⁻¹1
+            s11 = ones @ Vi[:, 1]
+            beta = (ones @ Vi[:, 0]) / s11
+            quad = a @ Vi[:, 0] - beta**2 * s11  # (a − β1)ᵀ V⁻¹ (a − β1)
+            log_det_h = torch.log(s11)
+        nll = 0.5 * (quad + 2.0 * torch.log(torch.diagonal(L)).sum() + log_det_h)
         # negative log priors up to constants (hand-written: torch.distributions cost more than
         # the n_HF × n_HF algebra): Normal on ρ, Gamma on s², LogNormal on the lengthscales
         log_ls = p[2 : 2 + d]
@@ -560,7 +590,8 @@ def _fit_hf_stage(
         "outputscale": s2.detach(),
         "lengthscale": ls.detach(),
         "noise": noise.detach(),
-        "beta": float(beta),
+        "beta": float(beta[0]) if trend else float(beta),
+        "slope": beta[1:].detach() if trend else torch.zeros(d, dtype=DTYPE),
         "neg_log_posterior": best[0],
     }
 
