@@ -383,7 +383,7 @@ def test_ar1_reads_an_hf_trend_as_a_trend_once_there_are_enough_hf_points(monkey
     # Forrester at the sizes of Emukit's tutorial (12 LF, 6 HF points, not nested): HF = 2·LF −
     # 20(x − 0.5) + 10. With a constant mean for δ the priors for alike fidelities held ρ at
     # 1.0-1.6 and δ short and wiggly (RMSE 1.1-13.6× Emukit's); δ's linear trend, integrated out
-    # from 3·(d + 1) HF points, lets the HF data say ρ = 2.
+    # and chosen by BIC from 3·(d + 1) HF points, lets the HF data say ρ = 2.
     from tuner.models import ar1
 
     X_test = np.linspace(0.0, 1.0, 201)[:, None]

@@ -13,12 +13,15 @@ one; two ways of fitting the hyperparameters (``prior=``):
 2. ρ, δ (variance, lengthscales) and the HF noise on the HF data given the LF posterior at the HF
    points — y_H ~ N(ρ·μ_L + β, ρ²·Σ_L + k_δ + σ²) — with β (δ's mean) integrated out under a flat
    prior (restricted likelihood). Matrices are n_HF × n_HF, so a handful of restarts is cheap.
-   From 3·(d + 1) HF points (``LINEAR_DELTA_MIN_HF_PER_COEF``) δ's mean is a linear trend
-   β₀ + βᵀx, integrated out the same way (Kennedy & O'Hagan's regression mean). On Forrester at
-   the sizes of Emukit's tutorial (12 LF, 6 HF; HF = 2·LF − 20(x − 0.5) + 10) a constant mean
-   left ρ at 1.0-1.6 under the priors for alike fidelities, with δ short and wiggly: RMSE ratio
-   to Emukit 1.75 (median of designs 0–9, up to 13.6); with the trend ρ ≈ 2 on 8 of 10 and
-   0.97 (0.51-1.97). Below the threshold the fit is bit for bit the one before: every default
+   From 3·(d + 1) HF points (``LINEAR_DELTA_MIN_HF_PER_COEF``) the stage is also fitted with δ's
+   mean a linear trend β₀ + βᵀx, integrated out the same way (Kennedy & O'Hagan's regression
+   mean), and the trend is kept if BIC prefers it (plug-in likelihood, ½·ln n_HF per extra
+   coefficient). On Forrester at the sizes of Emukit's tutorial (12 LF, 6 HF; HF = 2·LF −
+   20(x − 0.5) + 10) the constant mean left ρ at 1.0-1.6 under the priors for alike fidelities,
+   with δ short and wiggly: RMSE ratio to Emukit 1.75 (median of designs 0–9, up to 13.6); with
+   the choice ρ ≈ 2 on 8 of 10 and 0.97 (0.51-1.67). The trend always on lost elsewhere
+   (designs 0–4, Currin 20 / 10 1.04 → 1.08, Borehole 90 / 27 0.79 → 0.92); BIC keeps the
+   constant there. Below the threshold the fit is bit for bit the one before: every default
    Emukit case, and the tuning problem up to 20 HF laps (21 in 6-D).
 3. Only with fewer than 10·d LF points (``MIN_LF_PER_DIM``; the 10·d rule of computer
    experiments), where step 1 sees too few points to fix the LF kernel: a joint MAP refinement
@@ -131,10 +134,10 @@ JITTER = 1e-8
 # Below this many LF points per input the LF GP alone is poorly determined (the 10·d rule for
 # computer experiments, Loeppky, Sacks & Welch 2009), so the recursive fit is refined jointly.
 MIN_LF_PER_DIM = 10
-# From this many HF points per coefficient of a linear trend (d + 1 of them), δ's mean is the
-# trend β₀ + βᵀx (Kennedy & O'Hagan's regression mean h(x)ᵀβ), integrated out like β₀; below it
-# a constant: a trend fitted to fewer points takes what ρ and δ should explain (at 3·d on
-# Currin's 8 HF points in 2-D one of five designs went 1.00 → 1.12 against Emukit).
+# From this many HF points per coefficient of a linear trend (d + 1 of them), δ's mean may be
+# the trend β₀ + βᵀx (Kennedy & O'Hagan's regression mean h(x)ᵀβ), integrated out like β₀, if
+# BIC prefers it; below it a constant: a trend fitted to fewer points takes what ρ and δ should
+# explain (always on at 3·d, Currin's 8 HF points in 2-D: one of five designs 1.00 → 1.12).
 LINEAR_DELTA_MIN_HF_PER_COEF = 3
 # The refinement's δ-variance prior (``empirical_delta_variance_prior``).
 EMPIRICAL_DELTA_SHAPE = 1.5
@@ -421,7 +424,13 @@ def _fit_recursive(
         mu = (post.mean.squeeze(-1) - centre) / scale  # LF posterior at the HF points, LF units
         cov = post.distribution.covariance_matrix / scale**2
     y = (Yh.squeeze(-1) - centre) / scale
-    hf = _fit_hf_stage(Xh, y, mu, cov, d, seed=seed, noise_bounds=noise_bounds, maxiter=maxiter)
+    stage = {"seed": seed, "noise_bounds": noise_bounds, "maxiter": maxiter}
+    hf = _fit_hf_stage(Xh, y, mu, cov, d, trend=False, **stage)
+    if Xh.shape[0] >= LINEAR_DELTA_MIN_HF_PER_COEF * (d + 1):
+        with_trend = _fit_hf_stage(Xh, y, mu, cov, d, trend=True, **stage)
+        # BIC between the two means: the plug-in likelihood, ½·ln n per extra coefficient
+        if with_trend["profile"] + 0.5 * d * math.log(Xh.shape[0]) < hf["profile"]:
+            hf = with_trend
 
     data, standardize = (Xl, Yl, Xh, Yh), (centre, scale)
     refine = Xl.shape[0] < MIN_LF_PER_DIM * d
@@ -514,6 +523,7 @@ def _fit_hf_stage(
     cov: Tensor,
     d: int,
     *,
+    trend: bool = False,
     seed: int | None,
     noise_bounds: tuple[float, float],
     maxiter: int,
@@ -523,10 +533,10 @@ def _fit_hf_stage(
     y ~ N(ρ·μ + β·1, ρ²·Σ + s²·K_δ + σ²·I) with μ, Σ the LF posterior at the HF points; β has a
     flat prior and is integrated out (restricted likelihood), so one HF point carries no
     information about ρ or s² and cannot drive them to 0. Cheap: matrices are n_HF × n_HF.
-    From ``LINEAR_DELTA_MIN_HF_PER_COEF``·(d + 1) HF points δ's mean is β₀ + βᵀx, integrated
-    the same way (H = [1, X]): an HF map that is ρ·LF plus a trend (Forrester's HF = 2·LF −
-    20x + 20) no longer has to be read as ρ ≈ 1 plus a short, wiggly δ. Returned: "beta" (β₀)
-    and "slope" (β, zeros without the trend)."""
+    ``trend``: δ's mean is β₀ + βᵀx, integrated the same way (H = [1, X]), so that an HF map
+    that is ρ·LF plus a trend (Forrester's HF = 2·LF − 20x + 20) need not be read as ρ ≈ 1
+    plus a short, wiggly δ. Returned: "beta" (β₀), "slope" (β, zeros without the trend) and
+    "profile" (−log likelihood at β̂ plus the priors, for choosing between the two means)."""
     n = y.shape[0]
     ls_prior = LogNormalPrior(dim_scaled_loc(d) + DELTA_LOC_SHIFT, DIM_SCALED_SCALE)
     var_prior = GammaPrior(*DELTA_VARIANCE_PRIOR)
@@ -536,7 +546,6 @@ def _fit_hf_stage(
     r2 = _sq_dists(Xh)  # [d, n, n]
     ones = torch.ones(n, dtype=DTYPE)
     eye = torch.eye(n, dtype=DTYPE)
-    trend = n >= LINEAR_DELTA_MIN_HF_PER_COEF * (d + 1)
     H = torch.cat([ones[:, None], Xh], -1)  # the trend's basis (used only if ``trend``)
 
     def unpack(p: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -560,7 +569,9 @@ def _fit_hf_stage(
             beta = (ones @ Vi[:, 0]) / s11
             quad = a @ Vi[:, 0] - beta**2 * s11  # (a − β1)ᵀ V⁻¹ (a − β1)
             log_det_h = torch.log(s11)
-        nll = 0.5 * (quad + 2.0 * torch.log(torch.diagonal(L)).sum() + log_det_h)
+        log_det_v = 2.0 * torch.log(torch.diagonal(L)).sum()
+        nll = 0.5 * (quad + log_det_v + log_det_h)
+        profile = 0.5 * (quad + log_det_v)  # −log likelihood at β = β̂ (for choosing a mean)
         # negative log priors up to constants (hand-written: torch.distributions cost more than
         # the n_HF × n_HF algebra): Normal on ρ, Gamma on s², LogNormal on the lengthscales
         log_ls = p[2 : 2 + d]
@@ -569,7 +580,7 @@ def _fit_hf_stage(
             - (va - 1.0) * p[1] + vb * s2
             + (log_ls + (log_ls - ls_loc) ** 2 / (2.0 * ls_scale**2)).sum()
         )
-        return nll + nlp, beta
+        return nll + nlp, (beta, profile + nlp)
 
     # Cheap schedule as in fit_with_restarts: every start a few iterations, the best polished.
     starts = _hf_starts(y, mu, d, ls_prior, var_prior, seed)
@@ -583,7 +594,7 @@ def _fit_hf_stage(
         best = polished
     p = torch.as_tensor(best[1], dtype=DTYPE)
     with torch.no_grad():
-        _, beta = objective(p)
+        _, (beta, profile) = objective(p)
         rho, s2, ls, noise = unpack(p)
     return {
         "rho": float(rho),
@@ -593,6 +604,7 @@ def _fit_hf_stage(
         "beta": float(beta[0]) if trend else float(beta),
         "slope": beta[1:].detach() if trend else torch.zeros(d, dtype=DTYPE),
         "neg_log_posterior": best[0],
+        "profile": float(profile),
     }
 
 
