@@ -207,7 +207,7 @@ def main() -> int:
 
     opts = json.loads(args.opts)
     if args.controls:
-        return run_controls(designs, args.cases.split(","), Path(args.emukit_cache))
+        return run_controls(designs, args.cases.split(","), sizes, Path(args.emukit_cache))
     cache_path = Path(args.emukit_cache)
     cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
     rows: dict = {}
@@ -261,20 +261,21 @@ def median_ratios(name: str, per_design: list[dict]) -> dict[str, float]:
     return med
 
 
-def run_controls(designs: list[int], cases: list[str], cache_path: Path) -> int:
+def run_controls(designs: list[int], cases: list[str], sizes: dict[str, tuple[int, int]],
+                 cache_path: Path) -> int:
     """Ratio of Emukit's RMSE on standardised outputs to its RMSE on the raw ones, per model."""
     from tuner.testfunctions import TEST_FUNCTIONS
 
     cache = json.loads(cache_path.read_text())
     rows = {}
     for name in cases:
-        (n_lf, n_hf), fn = CASES[name], TEST_FUNCTIONS[name]
+        (n_lf, n_hf), fn = sizes[name], TEST_FUNCTIONS[name]
         X_test = test_points(fn.d)
         per_design = []
         for s in designs:
             X_lf, X_hf = design(fn, n_lf, n_hf, s)
             std = emukit_rmse(fn, X_lf, X_hf, X_test, s, standardise=True)
-            raw = cache[f"{name}/{s}"]
+            raw = cache[cache_key(name, (n_lf, n_hf), s)]
             per_design.append({"design": s, "standardised": std,
                                "ratio": {m: std[m] / raw[m] for m in MODELS}})
         rows[name] = {"median_ratio": median_ratios(name, per_design), "designs": per_design}

@@ -53,3 +53,18 @@ def long_gc_passes() -> Iterator[list[float]]:
         collector.join()
         gc.unfreeze()
         del junk
+
+
+@pytest.fixture(scope="session")
+def emukit_compare():
+    """bench/emukit_compare.py as a module (bench/ holds scripts, not a package): its designs,
+    cases and cache keys, for tests that check against or reuse them. Emukit itself is imported
+    only inside its functions, so loading needs no Emukit."""
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "bench" / "emukit_compare.py"
+    spec = importlib.util.spec_from_file_location("emukit_compare", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module

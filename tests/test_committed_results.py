@@ -52,22 +52,11 @@ def test_the_independent_search_does_not_beat_j_star(name):
     assert again.cost[0] >= 0.999 * OPTIMA[name]["cost"]
 
 
-def _emukit_compare():
-    """bench/emukit_compare.py as a module (bench/ is scripts, not a package)."""
-    import importlib.util
-
-    path = RESULTS.parent / "emukit_compare.py"
-    spec = importlib.util.spec_from_file_location("emukit_compare", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 @pytest.mark.parametrize("path", sorted(RESULTS.glob("emukit_compare*.json")), ids=lambda p: p.name)
-def test_each_emukit_comparison_divides_by_the_cached_emukit_run(path):
+def test_each_emukit_comparison_divides_by_the_cached_emukit_run(path, emukit_compare):
     # a ratio is only as good as the Emukit RMSE under it: every committed comparison (at the
     # default sizes or at --sizes) must use the cache entry of its own design and sizes
-    ec = _emukit_compare()
+    ec = emukit_compare
     cache = json.loads((RESULTS / "emukit_rmse.json").read_text())
     result = json.loads(path.read_text())
     for name, case in result["cases"].items():
@@ -79,7 +68,6 @@ def test_each_emukit_comparison_divides_by_the_cached_emukit_run(path):
 
 
 @pytest.mark.parametrize("text", ["foo=20x8", "currin=20", "park=0x3"])
-def test_emukit_compare_rejects_bad_sizes_with_a_message(text):
-    ec = _emukit_compare()
+def test_emukit_compare_rejects_bad_sizes_with_a_message(text, emukit_compare):
     with pytest.raises(SystemExit, match="--sizes"):
-        ec._sizes(text)
+        emukit_compare._sizes(text)

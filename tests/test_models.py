@@ -173,7 +173,9 @@ def test_noise_variance_stays_in_its_configurable_box() -> None:
     assert noise.shape == (2,) and np.all((noise >= 1e-5) & (noise <= 2e-4))
 
 
-def test_ar1_refines_jointly_when_the_lf_set_is_too_small_to_stand_alone(monkeypatch) -> None:
+def test_ar1_refines_jointly_when_the_lf_set_is_too_small_to_stand_alone(
+    monkeypatch, emukit_compare
+) -> None:
     # Currin, 12 LF / 5 HF points in 2-D: fewer than 10·d LF points, so the LF GP fitted alone
     # is poorly determined and the HF points must help shape it (a joint MAP refinement).
     from tuner.models import ar1
@@ -181,7 +183,7 @@ def test_ar1_refines_jointly_when_the_lf_set_is_too_small_to_stand_alone(monkeyp
     X_test = np.random.default_rng([1000, 2]).random((1000, 2))
 
     def rmse(seed: int) -> tuple[float, bool]:
-        X_lf, X_hf = _currin_design(seed)
+        X_lf, X_hf = emukit_compare.design(CURRIN, 12, 5, seed)
         model = fit_model("ar1", X_lf, CURRIN.low(X_lf), X_hf, CURRIN.high(X_hf), seed=0)
         return _hf_rmse(model, CURRIN, X_test), model.refined
 
@@ -194,17 +196,6 @@ def test_ar1_refines_jointly_when_the_lf_set_is_too_small_to_stand_alone(monkeyp
     assert sum(a for a, _ in refined) <= 0.9 * sum(b for b, _ in alone), (refined, alone)
 
 
-def _emukit_design(fn, n_lf: int, n_hf: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """LF and HF inputs of bench/emukit_compare.py's design ``seed`` of ``fn``."""
-    rng = np.random.default_rng([seed, fn.d, n_lf])
-    return rng.random((n_lf, fn.d)), rng.random((n_hf, fn.d))
-
-
-def _currin_design(seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """12 LF and 5 HF inputs of bench/emukit_compare.py's Currin design ``seed``."""
-    return _emukit_design(CURRIN, 12, 5, seed)
-
-
 def _hf_rmse(model: torch.nn.Module, fn, X_test: np.ndarray) -> float:
     """RMSE of the model's HF posterior mean against ``fn``'s HF map on X_test."""
     with torch.no_grad():
@@ -212,13 +203,13 @@ def _hf_rmse(model: torch.nn.Module, fn, X_test: np.ndarray) -> float:
     return float(np.sqrt(np.mean((pred - fn.high(X_test)) ** 2)))
 
 
-def test_refined_ar1_reads_rho_from_the_outputs_level() -> None:
+def test_refined_ar1_reads_rho_from_the_outputs_level(emukit_compare) -> None:
     # Currin's LF map is a local average of its HF one (ρ = 1, δ ≈ 0 in raw units). From 12 LF
     # and 5 HF points the shape alone put ρ anywhere in 0.73-1.10 (the HF stage's estimates
     # here); a zero mean in raw units lets the HF data's level tell ρ, as Emukit's ML (0.97-1.02
     # on these designs) does, and the empirical δ prior lets the HF points read as LF data.
     for seed in range(10, 15):
-        X_lf, X_hf = _currin_design(seed)
+        X_lf, X_hf = emukit_compare.design(CURRIN, 12, 5, seed)
         model = fit_model("ar1", X_lf, CURRIN.low(X_lf), X_hf, CURRIN.high(X_hf), seed=0)
         variances = model.covar_module.outputscales.detach()
         assert model.refined and isinstance(model.mean_module, RawZeroMean), seed
@@ -226,11 +217,11 @@ def test_refined_ar1_reads_rho_from_the_outputs_level() -> None:
         assert variances[1] <= 0.05 * variances[0], (seed, variances)
 
 
-def test_refined_ar1_does_not_read_an_hf_offset_as_rho() -> None:
+def test_refined_ar1_does_not_read_an_hf_offset_as_rho(emukit_compare) -> None:
     # HF = Currin's HF map + 10: the levels no longer say ρ (raw zero mean alone put ρ at 1.93
     # on design 11). The free constants win the penalised evidence and ρ stays near the shape's 1.
     for seed in range(10, 15):
-        X_lf, X_hf = _currin_design(seed)
+        X_lf, X_hf = emukit_compare.design(CURRIN, 12, 5, seed)
         model = fit_model("ar1", X_lf, CURRIN.low(X_lf), X_hf, CURRIN.high(X_hf) + 10.0, seed=0)
         assert isinstance(model.mean_module, FidelityConstantMean), seed
         assert abs(model.rho - 1.0) <= 0.3, (seed, model.rho)
@@ -379,7 +370,9 @@ def test_the_papers_settings_stay_selectable(kind: str) -> None:
         fit_model(kind, X_lf, Y_lf, X_hf, Y_hf, prior="weak")
 
 
-def test_ar1_reads_an_hf_trend_as_a_trend_once_there_are_enough_hf_points(monkeypatch) -> None:
+def test_ar1_reads_an_hf_trend_as_a_trend_once_there_are_enough_hf_points(
+    monkeypatch, emukit_compare
+) -> None:
     # Forrester at the sizes of Emukit's tutorial (12 LF, 6 HF points, not nested): HF = 2·LF −
     # 20(x − 0.5) + 10. With a constant mean for δ the priors for alike fidelities held ρ at
     # 1.0-1.6 and δ short and wiggly (RMSE 1.1-13.6× Emukit's); δ's linear trend, integrated out
@@ -389,7 +382,7 @@ def test_ar1_reads_an_hf_trend_as_a_trend_once_there_are_enough_hf_points(monkey
     X_test = np.linspace(0.0, 1.0, 201)[:, None]
 
     def fit(seed: int) -> tuple[float, float]:
-        X_lf, X_hf = _emukit_design(FORRESTER, 12, 6, seed)
+        X_lf, X_hf = emukit_compare.design(FORRESTER, 12, 6, seed)
         model = fit_model("ar1", X_lf, FORRESTER.low(X_lf), X_hf, FORRESTER.high(X_hf), seed=0)
         return model.rho, _hf_rmse(model, FORRESTER, X_test)
 

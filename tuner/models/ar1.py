@@ -546,7 +546,7 @@ def _fit_hf_stage(
     r2 = _sq_dists(Xh)  # [d, n, n]
     ones = torch.ones(n, dtype=DTYPE)
     eye = torch.eye(n, dtype=DTYPE)
-    H = torch.cat([ones[:, None], Xh], -1)  # the trend's basis (used only if ``trend``)
+    H = torch.cat([ones[:, None], Xh], -1) if trend else None  # the trend's basis
 
     def unpack(p: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
         rho, log_s2, log_ls, u = p[0], p[1], p[2 : 2 + d], p[2 + d]
@@ -596,13 +596,14 @@ def _fit_hf_stage(
     with torch.no_grad():
         _, (beta, profile) = objective(p)
         rho, s2, ls, noise = unpack(p)
+    coef = beta.reshape(-1)  # β₀ (and β with the trend)
     return {
         "rho": float(rho),
         "outputscale": s2.detach(),
         "lengthscale": ls.detach(),
         "noise": noise.detach(),
-        "beta": float(beta[0]) if trend else float(beta),
-        "slope": beta[1:].detach() if trend else torch.zeros(d, dtype=DTYPE),
+        "beta": float(coef[0]),
+        "slope": coef[1:] if trend else torch.zeros(d, dtype=DTYPE),
         "neg_log_posterior": best[0],
         "profile": float(profile),
     }

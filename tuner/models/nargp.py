@@ -20,12 +20,13 @@ Fit in two steps, as in the paper: the LF GP (an SFGP on the LF data), then the 
   AR1's HF stage, b ~ N(0, 30²) LF standard deviations (near-flat, see below), and k_δ's
   variance ~ Gamma(3, 6) (AR1's prior). The HF outputs are standardised with the LF data's
   centre and scale, and δ is no longer than the cube's diagonal √d (longer, δ is a constant,
-  which b already is). Why (issue 12, measured): with a constant mean, 5 HF points cannot teach z(f) and the prediction
-  fell back to the HF mean between them; a fitted linear mean took the data and δ collapsed
-  (variance 0.002, lengthscale 0.13); with 3 HF points of similar cost, the HF data's own scale
-  or a δ at ℓ = 39 made the posterior std collapse to ~5 % of the cost's spread. Against Emukit
-  (median RMSE ratio, designs 0–4 / held-out 5–9) this took Currin from 1.18 / 0.80 to
-  0.88 / 0.56, Park 2.22 / 1.26 → 0.94 / 0.27, Borehole 0.79 / 0.71 → 0.21 / 0.05.
+  which b already is). Why (issue 12, measured): with a constant mean, 5 HF points cannot
+  teach z(f) and the prediction fell back to the HF mean between them; a fitted linear mean
+  took the data and δ collapsed (variance 0.002, lengthscale 0.13); with 3 HF points of
+  similar cost, the HF data's own scale or a δ at ℓ = 39 made the posterior std collapse to
+  ~5 % of the cost's spread. Against Emukit (median RMSE ratio, designs 0–4 / held-out 5–9)
+  this took Currin from 1.18 / 0.80 to 0.88 / 0.56, Park 2.22 / 1.26 → 0.94 / 0.27, Borehole
+  0.79 / 0.71 → 0.21 / 0.05.
 - ``"auto"``: k_ρ·k_f's variance ~ Gamma(2, 1) (``RHO_F_VARIANCE_PRIOR``), the one HF variance
   that had no prior. Without it, on small LF sets (14 points in 3-D, 26 in 6-D) 2-3 HF points at
   twice the LF cost put 9-13× the LF variance into the nonlinear part and the HF mean lost the LF
