@@ -6,7 +6,8 @@ LogEI through the same ``optimize_acquisition``) on the same points in the same 
 ``stgp_all`` on all LF + HF points pooled (the same matrix size as AR1: the like-for-like
 implementation cost, used for the ratios) and ``stgp_hf`` on the HF points only (what SFGP-BO
 costs with BoTorch's defaults). Methods are interleaved within each repeat so machine load hits
-all of them alike.
+all of them alike, and the ratio target is judged on the median of the per-design ratios
+(``paired_ratio_to_stgp_all``; the ratio of the two medians is kept beside it).
 """
 
 from __future__ import annotations
@@ -128,8 +129,15 @@ def _run_latency(n_lf: int, n_hf: tuple[int, ...], repeats: int, seed: int) -> d
                 samples[name].append(run(data, seed + r))
         summary = {name: _summary(s) for name, s in samples.items()}
         base = summary["stgp_all"]["median_s"]
-        summary["ratio_to_stgp_all"] = {
-            m: summary[m]["median_s"] / base for m in ("sfgp", "ar1", "ar1_warm", "nargp")
+        compared = ("sfgp", "ar1", "ar1_warm", "nargp")
+        summary["ratio_to_stgp_all"] = {m: summary[m]["median_s"] / base for m in compared}
+        # per design, then the median: a slow spell of a shared machine hits one proposal and
+        # its plain-GP pair alike, where a ratio of two medians can take it on one side only
+        summary["paired_ratio_to_stgp_all"] = {
+            m: statistics.median(
+                a["total"] / b["total"] for a, b in zip(samples[m], samples["stgp_all"])
+            )
+            for m in compared
         }
         results[str(n)] = summary
 
@@ -153,7 +161,7 @@ def _run_latency(n_lf: int, n_hf: tuple[int, ...], repeats: int, seed: int) -> d
             "met": {
                 "median": ar1["median_s"] <= TARGET_MEDIAN_S,
                 "p95": ar1["p95_s"] <= TARGET_P95_S,
-                "ratio": largest["ratio_to_stgp_all"]["ar1"] <= TARGET_RATIO,
+                "ratio": largest["paired_ratio_to_stgp_all"]["ar1"] <= TARGET_RATIO,
             },
         },
     }

@@ -22,8 +22,9 @@ def run(args: argparse.Namespace) -> int:
     res = run_latency(repeats=args.repeats)
     if not args.json:
         for n, r in res["results"].items():
-            print(f"80 LF + {n:>2} HF: " + "  ".join(
-                f"{m} {r[m]['median_s']:.3f}/{r[m]['p95_s']:.3f}s" for m in
-                ("ar1", "nargp", "sfgp", "stgp_all")) + f"  ar1/stgp {r['ratio_to_stgp_all']['ar1']:.2f}")
+            times = "  ".join(f"{m} {r[m]['median_s']:.3f}/{r[m]['p95_s']:.3f}s"
+                              for m in ("ar1", "nargp", "sfgp", "stgp_all"))
+            ratio = r["paired_ratio_to_stgp_all"]["ar1"]
+            print(f"80 LF + {n:>2} HF: {times}  ar1/stgp {ratio:.2f} (median of pairs)")
     write_result(args, res)
     return 0
