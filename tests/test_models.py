@@ -393,3 +393,30 @@ def test_ar1_reads_an_hf_trend_as_a_trend_once_there_are_enough_hf_points(
     assert sum(abs(rho - 2.0) < 0.3 for rho, _ in trend) >= 4, trend
     ratios = [t / c for (_, t), (_, c) in zip(trend, constant)]
     assert np.median(ratios) <= 0.6, ratios
+
+
+def test_ar1_trend_fit_from_warm_starts_reaches_the_cold_fits_optimum(
+    monkeypatch, emukit_compare
+) -> None:
+    # The trend fit starts from the constant fit's optimum and a least-squares start, where the
+    # constant fit screens four cold starts: the second fit must not settle for less to be cheap.
+    from tuner.bench.latency import _design
+    from tuner.models import ar1
+
+    fit_stage, pairs = ar1._fit_hf_stage, []
+
+    def both(Xh, y, mu, cov, d, **kw):
+        fitted = fit_stage(Xh, y, mu, cov, d, **kw)
+        if kw.get("trend"):
+            cold = fit_stage(Xh, y, mu, cov, d, **{k: v for k, v in kw.items() if k != "starts"})
+            pairs.append((fitted["neg_log_posterior"], cold["neg_log_posterior"]))
+        return fitted
+
+    monkeypatch.setattr(ar1, "_fit_hf_stage", both)
+    for seed in range(4):
+        X_lf, X_hf = emukit_compare.design(FORRESTER, 12, 6, seed)
+        fit_model("ar1", X_lf, FORRESTER.low(X_lf), X_hf, FORRESTER.high(X_hf), seed=0)
+    for seed in range(2):  # the latency benchmark's 6-D problem at 80 LF + 30 HF
+        fit_model("ar1", *_design(80, 30, seed), seed=seed)
+    assert len(pairs) == 6
+    assert all(warm <= cold + 0.01 for warm, cold in pairs), pairs

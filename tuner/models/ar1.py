@@ -16,10 +16,11 @@ one; two ways of fitting the hyperparameters (``prior=``):
    From 3·(d + 1) HF points (``LINEAR_DELTA_MIN_HF_PER_COEF``) the stage is also fitted with δ's
    mean a linear trend β₀ + βᵀx, integrated out the same way (Kennedy & O'Hagan's regression
    mean), and the trend is kept if BIC prefers it (plug-in likelihood, ½·ln n_HF per extra
-   coefficient). On Forrester at the sizes of Emukit's tutorial (12 LF, 6 HF; HF = 2·LF −
-   20(x − 0.5) + 10) the constant mean left ρ at 1.0-1.6 under the priors for alike fidelities,
-   with δ short and wiggly: RMSE ratio to Emukit 1.75 (median of designs 0–9, up to 13.6); with
-   the choice ρ ≈ 2 on 8 of 10 and 0.97 (0.51-1.67). The trend always on lost elsewhere
+   coefficient); that second fit starts warm (``_trend_start``). On Forrester at the sizes of
+   Emukit's tutorial (12 LF, 6 HF; HF = 2·LF − 20(x − 0.5) + 10) the constant mean left ρ at
+   1.0-1.6 under the priors for alike fidelities, with δ short and wiggly: RMSE ratio to Emukit
+   1.75 (median of designs 0–9, up to 13.6); with the choice ρ ≈ 2 on 8 of 10 and 0.97
+   (0.51-1.67). The trend always on lost elsewhere
    (designs 0–4, Currin 20 / 10 1.04 → 1.08, Borehole 90 / 27 0.79 → 0.92); BIC keeps the
    constant there. Below the threshold the fit is bit for bit the one before: every default
    Emukit case, and the tuning problem up to 20 HF laps (21 in 6-D).
@@ -427,7 +428,8 @@ def _fit_recursive(
     stage = {"seed": seed, "noise_bounds": noise_bounds, "maxiter": maxiter}
     hf = _fit_hf_stage(Xh, y, mu, cov, d, trend=False, **stage)
     if Xh.shape[0] >= LINEAR_DELTA_MIN_HF_PER_COEF * (d + 1):
-        with_trend = _fit_hf_stage(Xh, y, mu, cov, d, trend=True, **stage)
+        starts = [hf["params"], _trend_start(Xh, y, mu, hf["params"])]
+        with_trend = _fit_hf_stage(Xh, y, mu, cov, d, trend=True, starts=starts, **stage)
         # BIC between the two means: the plug-in likelihood, ½·ln n per extra coefficient
         if with_trend["profile"] + 0.5 * d * math.log(Xh.shape[0]) < hf["profile"]:
             hf = with_trend
@@ -524,6 +526,7 @@ def _fit_hf_stage(
     d: int,
     *,
     trend: bool = False,
+    starts: list[np.ndarray] | None = None,
     seed: int | None,
     noise_bounds: tuple[float, float],
     maxiter: int,
@@ -535,8 +538,10 @@ def _fit_hf_stage(
     information about ρ or s² and cannot drive them to 0. Cheap: matrices are n_HF × n_HF.
     ``trend``: δ's mean is β₀ + βᵀx, integrated the same way (H = [1, X]), so that an HF map
     that is ρ·LF plus a trend (Forrester's HF = 2·LF − 20x + 20) need not be read as ρ ≈ 1
-    plus a short, wiggly δ. Returned: "beta" (β₀), "slope" (β, zeros without the trend) and
-    "profile" (−log likelihood at β̂ plus the priors, for choosing between the two means)."""
+    plus a short, wiggly δ. ``starts``: warm starting points, of which only the best-valued is
+    optimised (default: the cold ``_hf_starts``, each screened). Returned: "beta" (β₀), "slope"
+    (β, zeros without the trend), "profile" (−log likelihood at β̂ plus the priors, for choosing
+    between the two means) and "params" (the optimum, packed)."""
     n = y.shape[0]
     ls_prior = LogNormalPrior(dim_scaled_loc(d) + DELTA_LOC_SHIFT, DIM_SCALED_SCALE)
     var_prior = GammaPrior(*DELTA_VARIANCE_PRIOR)
@@ -583,9 +588,12 @@ def _fit_hf_stage(
         return nll + nlp, (beta, profile + nlp)
 
     # Cheap schedule as in fit_with_restarts: every start a few iterations, the best polished.
-    starts = _hf_starts(y, mu, d, ls_prior, var_prior, seed)
-    screened = [_minimise(objective, p0, SCREEN_MAXITER) for p0 in starts]
-    screened = [r for r in screened if r is not None]
+    if starts is None:  # cold: every start a few iterations
+        starts = _hf_starts(y, mu, d, ls_prior, var_prior, seed)
+        screened = [_minimise(objective, p0, SCREEN_MAXITER) for p0 in starts]
+    else:  # warm: only the best-valued start goes on
+        screened = [(_value(objective, p0), p0) for p0 in starts]
+    screened = [r for r in screened if r is not None and math.isfinite(r[0])]
     if not screened:
         raise RuntimeError("AR1's HF-stage fit failed from every start (degenerate data?)")
     best = min(screened, key=lambda r: r[0])
@@ -606,7 +614,23 @@ def _fit_hf_stage(
         "slope": coef[1:] if trend else torch.zeros(d, dtype=DTYPE),
         "neg_log_posterior": best[0],
         "profile": float(profile),
+        "params": best[1],
     }
+
+
+def _trend_start(Xh: Tensor, y: Tensor, mu: Tensor, p_const: np.ndarray) -> np.ndarray:
+    """The trend fit's second start (its first is the constant fit's optimum): ρ and δ's
+    variance from least squares of y on [μ_L, 1, x], the constant fit's lengthscales and noise.
+    Two warm starts, the best-valued one optimised, where the constant fit screens four cold
+    ones: at 80 LF + 30 HF points that took the trend fit from 0.15-0.34 s of a 0.5-0.7 s fit
+    to 0.04-0.12 s, at the same optimum."""
+    A = torch.cat([mu[:, None], torch.ones_like(mu)[:, None], Xh], -1)
+    coef = torch.linalg.lstsq(A, y[:, None]).solution.reshape(-1)
+    resid = y - A @ coef
+    s = p_const.copy()
+    s[0] = float(coef[0])
+    s[1] = math.log(max(float(resid.var()), 1e-3))
+    return s
 
 
 def _hf_starts(
@@ -634,6 +658,16 @@ def _hf_starts(
         s[2 : 2 + d] = mode_ls + 0.75 * rng.standard_normal(d)
         starts.append(s)
     return starts
+
+
+def _value(objective, p: np.ndarray) -> float:
+    """The objective at p, inf where it cannot be evaluated (not PD)."""
+    try:
+        with torch.no_grad():
+            value, _ = objective(torch.tensor(p, dtype=DTYPE))
+    except (RuntimeError, ValueError):
+        return math.inf
+    return float(value)
 
 
 def _minimise(objective, p0: np.ndarray, maxiter: int) -> tuple[float, np.ndarray] | None:
