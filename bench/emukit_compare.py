@@ -22,7 +22,9 @@ Emukit is not a dependency of the project. Run with a separate environment that 
 torch/BoTorch are taken from the project's environment (``--site``, default the main venv's
 site-packages, appended AFTER Emukit's own packages). Emukit's numbers are cached in
 ``--emukit-cache`` (they do not change when the tuner does); ``--tuner-only`` runs without Emukit
-from that cache, so the project's own venv can re-measure variants quickly.
+from that cache, so the project's own venv can re-measure variants quickly. ``--botorch-default``
+(also from the cache) puts BoTorch's own default ``SingleTaskGP`` beside the tuner's SFGP, to read
+the SFGP's ratio against the peer library's choice of priors.
 """
 
 from __future__ import annotations
@@ -179,6 +181,9 @@ def main() -> int:
     ap.add_argument("--controls", action="store_true",
                     help="Emukit's models on standardised outputs vs on raw ones → "
                     "bench/results/emukit_controls.json (no tuner models)")
+    ap.add_argument("--botorch-default", action="store_true",
+                    help="BoTorch's own default SingleTaskGP on the HF data vs Emukit's HF-only GP, "
+                    "beside the tuner's SFGP → --out (no Emukit needed: its cache)")
     ap.add_argument("--opts", default="{}", help="JSON dict of fit_model options, e.g. '{\"prior\": \"paper\"}'")
     ap.add_argument("--cases", default=",".join(CASES),
                     help=f"comma-separated functions of {', '.join(ALL_CASES)} (default %(default)s)")
@@ -208,6 +213,8 @@ def main() -> int:
     opts = json.loads(args.opts)
     if args.controls:
         return run_controls(designs, args.cases.split(","), sizes, Path(args.emukit_cache))
+    if args.botorch_default:
+        return run_botorch_default(args, designs, sizes)
     cache_path = Path(args.emukit_cache)
     cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
     rows: dict = {}
@@ -290,6 +297,65 @@ def run_controls(designs: list[int], cases: list[str], sizes: dict[str, tuple[in
         "cases": rows,
     }
     (HERE / "results" / "emukit_controls.json").write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+def botorch_default_rmse(X_hf, y_hf, X_test, y_test) -> float:
+    """BoTorch's SingleTaskGP with every default (its RBF kernel, priors, Standardize) on the HF
+    data: the peer library's single-fidelity GP, for the SFGP's ratio to be read against."""
+    import torch
+    from botorch.fit import fit_gpytorch_mll
+    from botorch.models import SingleTaskGP
+    from gpytorch.mlls import ExactMarginalLogLikelihood
+
+    model = SingleTaskGP(torch.tensor(X_hf), torch.tensor(y_hf).reshape(-1, 1))
+    fit_gpytorch_mll(ExactMarginalLogLikelihood(model.likelihood, model))
+    with torch.no_grad():
+        return rmse(model.posterior(torch.tensor(X_test)).mean.numpy(), y_test)
+
+
+def run_botorch_default(args: argparse.Namespace, designs: list[int],
+                        sizes: dict[str, tuple[int, int]]) -> int:
+    """Ratio to Emukit's HF-only GP of BoTorch's default SingleTaskGP and of the tuner's SFGP."""
+    import torch
+
+    from tuner.models import fit_model
+    from tuner.testfunctions import TEST_FUNCTIONS
+
+    torch.manual_seed(0)  # fit_gpytorch_mll's retries draw from the global generator
+    cache = json.loads(Path(args.emukit_cache).read_text())
+    kinds = ("botorch_default", "sfgp")
+    rows = {}
+    for name in args.cases.split(","):
+        (n_lf, n_hf), fn = sizes[name], TEST_FUNCTIONS[name]
+        X_test = test_points(fn.d)
+        y_test = fn.high(X_test)
+        per_design = []
+        for s in designs:
+            X_lf, X_hf = design(fn, n_lf, n_hf, s)
+            key = cache_key(name, (n_lf, n_hf), s)
+            emukit = cache[key]["sfgp"]  # both are single-fidelity: against the HF-only GP
+            sfgp = fit_model("sfgp", X_lf, fn.low(X_lf), X_hf, fn.high(X_hf), seed=0)
+            with torch.no_grad():
+                ours = rmse(sfgp.posterior(torch.tensor(X_test)).mean.numpy(), y_test)
+            peer = botorch_default_rmse(X_hf, fn.high(X_hf), X_test, y_test)
+            tuner = {"botorch_default": peer, "sfgp": ours}
+            per_design.append({"design": s, "emukit": cache[key], "tuner": tuner, "against": "sfgp",
+                               "ratio": {k: v / emukit for k, v in tuner.items()}})
+        med = {k: statistics.median(r["ratio"][k] for r in per_design) for k in kinds}
+        print(f"{name:9s} " + "  ".join(f"{k} {med[k]:.3f}" for k in kinds), flush=True)
+        rows[name] = {"n_lf": n_lf, "n_hf": n_hf, "median_ratio": med, "designs": per_design}
+    result = {
+        "what": "RMSE of the HF posterior mean on 1000 uniform test points, ratio to Emukit's "
+                "HF-only GP on the same design: BoTorch's default SingleTaskGP and the tuner's "
+                f"SFGP, both on the HF data only; median over designs {args.designs}",
+        "command": "PYTHONPATH=. .venv/bin/python bench/emukit_compare.py --botorch-default"
+                   f" --designs {args.designs} --out {Path(args.out).name}",
+        "designs": designs,
+        "median_ratio": {n: r["median_ratio"] for n, r in rows.items()},
+        "cases": rows,
+    }
+    Path(args.out).write_text(json.dumps(result, indent=1) + "\n")
     return 0
 
 

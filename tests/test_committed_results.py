@@ -64,7 +64,8 @@ def test_each_emukit_comparison_divides_by_the_cached_emukit_run(path, emukit_co
             key = ec.cache_key(name, (case["n_lf"], case["n_hf"]), row["design"])
             assert row["emukit"] == cache[key], (path.name, key)
             for model, ratio in row["ratio"].items():
-                assert ratio == pytest.approx(row["tuner"][model] / cache[key][model])
+                against = row.get("against", model)  # Emukit's model under the ratio
+                assert ratio == pytest.approx(row["tuner"][model] / cache[key][against])
 
 
 @pytest.mark.parametrize("text", ["foo=20x8", "currin=20", "park=0x3"])
