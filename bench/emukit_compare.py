@@ -123,14 +123,14 @@ def emukit_rmse(fn, X_lf, X_hf, X_test, seed: int, standardise: bool = False) ->
     return out
 
 
-def tuner_rmse(fn, X_lf, X_hf, X_test, opts: dict) -> dict[str, float]:
+def tuner_rmse(fn, X_lf, X_hf, X_test, opts: dict, kinds=MODELS) -> dict[str, float]:
     import torch
 
     from tuner.models import fit_model
 
     y_test = fn.high(X_test)
     out = {}
-    for kind in MODELS:
+    for kind in kinds:
         model = fit_model(kind, X_lf, fn.low(X_lf), X_hf, fn.high(X_hf), seed=0, **opts)
         with torch.no_grad():
             out[kind] = rmse(model.posterior(torch.tensor(X_test)).mean.numpy(), y_test)
@@ -319,7 +319,6 @@ def run_botorch_default(args: argparse.Namespace, designs: list[int],
     """Ratio to Emukit's HF-only GP of BoTorch's default SingleTaskGP and of the tuner's SFGP."""
     import torch
 
-    from tuner.models import fit_model
     from tuner.testfunctions import TEST_FUNCTIONS
 
     torch.manual_seed(0)  # fit_gpytorch_mll's retries draw from the global generator
@@ -335,9 +334,7 @@ def run_botorch_default(args: argparse.Namespace, designs: list[int],
             X_lf, X_hf = design(fn, n_lf, n_hf, s)
             key = cache_key(name, (n_lf, n_hf), s)
             emukit = cache[key]["sfgp"]  # both are single-fidelity: against the HF-only GP
-            sfgp = fit_model("sfgp", X_lf, fn.low(X_lf), X_hf, fn.high(X_hf), seed=0)
-            with torch.no_grad():
-                ours = rmse(sfgp.posterior(torch.tensor(X_test)).mean.numpy(), y_test)
+            ours = tuner_rmse(fn, X_lf, X_hf, X_test, {}, kinds=("sfgp",))["sfgp"]
             peer = botorch_default_rmse(X_hf, fn.high(X_hf), X_test, y_test)
             tuner = {"botorch_default": peer, "sfgp": ours}
             per_design.append({"design": s, "emukit": cache[key], "tuner": tuner, "against": "sfgp",
@@ -350,7 +347,7 @@ def run_botorch_default(args: argparse.Namespace, designs: list[int],
                 "HF-only GP on the same design: BoTorch's default SingleTaskGP and the tuner's "
                 f"SFGP, both on the HF data only; median over designs {args.designs}",
         "command": "PYTHONPATH=. .venv/bin/python bench/emukit_compare.py --botorch-default"
-                   f" --designs {args.designs} --out {Path(args.out).name}",
+                   f" --designs {args.designs} --out {args.out}",
         "designs": designs,
         "median_ratio": {n: r["median_ratio"] for n, r in rows.items()},
         "cases": rows,
