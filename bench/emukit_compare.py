@@ -261,10 +261,10 @@ def main() -> int:
     return 0
 
 
-def median_ratios(name: str, per_design: list[dict]) -> dict[str, float]:
+def median_ratios(name: str, per_design: list[dict], kinds=MODELS) -> dict[str, float]:
     """Each model's median ratio over the designs, printed as one line."""
-    med = {m: statistics.median(r["ratio"][m] for r in per_design) for m in MODELS}
-    print(f"{name:9s} " + "  ".join(f"{m} {med[m]:.3f}" for m in MODELS), flush=True)
+    med = {m: statistics.median(r["ratio"][m] for r in per_design) for m in kinds}
+    print(f"{name:9s} " + "  ".join(f"{m} {med[m]:.3f}" for m in kinds), flush=True)
     return med
 
 
@@ -339,8 +339,7 @@ def run_botorch_default(args: argparse.Namespace, designs: list[int],
             tuner = {"botorch_default": peer, "sfgp": ours}
             per_design.append({"design": s, "emukit": cache[key], "tuner": tuner, "against": "sfgp",
                                "ratio": {k: v / emukit for k, v in tuner.items()}})
-        med = {k: statistics.median(r["ratio"][k] for r in per_design) for k in kinds}
-        print(f"{name:9s} " + "  ".join(f"{k} {med[k]:.3f}" for k in kinds), flush=True)
+        med = median_ratios(name, per_design, kinds)
         rows[name] = {"n_lf": n_lf, "n_hf": n_hf, "median_ratio": med, "designs": per_design}
     result = {
         "what": "RMSE of the HF posterior mean on 1000 uniform test points, ratio to Emukit's "

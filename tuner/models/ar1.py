@@ -626,9 +626,14 @@ def _trend_start(Xh: Tensor, y: Tensor, mu: Tensor, p_const: np.ndarray) -> np.n
     to 0.04-0.12 s, at the same optimum."""
     A = torch.cat([mu[:, None], torch.ones_like(mu)[:, None], Xh], -1)
     coef = torch.linalg.lstsq(A, y[:, None]).solution.reshape(-1)
-    resid = y - A @ coef
-    s = p_const.copy()
-    s[0] = float(coef[0])
+    return _regression_start(p_const, float(coef[0]), y - A @ coef)
+
+
+def _regression_start(p: np.ndarray, rho: float, resid: Tensor) -> np.ndarray:
+    """``p`` with ρ and δ's variance from a regression of the HF data on the LF posterior mean:
+    its coefficient on μ_L and its residuals' variance (floored at 1e-3)."""
+    s = p.copy()
+    s[0] = rho
     s[1] = math.log(max(float(resid.var()), 1e-3))
     return s
 
@@ -645,11 +650,7 @@ def _hf_starts(
     n = y.shape[0]
     if n >= 3 and float(mu.std()) > 0:
         slope = float(((mu - mu.mean()) * (y - y.mean())).sum() / ((mu - mu.mean()) ** 2).sum())
-        resid = y - y.mean() - slope * (mu - mu.mean())
-        s = base.copy()
-        s[0] = slope
-        s[1] = math.log(max(float(resid.var()), 1e-3))
-        starts.append(s)
+        starts.append(_regression_start(base, slope, y - y.mean() - slope * (mu - mu.mean())))
     rng = np.random.default_rng(0 if seed is None else int(seed))
     for _ in range(HF_RANDOM_STARTS if n >= 2 else 0):
         s = base.copy()
