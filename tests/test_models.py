@@ -420,3 +420,17 @@ def test_ar1_trend_fit_from_warm_starts_reaches_the_cold_fits_optimum(
         fit_model("ar1", *_design(80, 30, seed), seed=seed)
     assert len(pairs) == 6
     assert all(warm <= cold + 0.01 for warm, cold in pairs), pairs
+
+
+def test_sfgp_with_one_point_keeps_its_prior_uncertainty() -> None:
+    # One lap identifies no hyperparameter; fitted anyway, the SFGP shrank its signal variance to
+    # nothing and predicted that lap's J ± 1e-5 everywhere (BoTorch's own default keeps ~1).
+    x = np.random.default_rng(3).random((1, 6))
+    model = fit_model("sfgp", np.empty((0, 6)), np.empty(0), x, np.array([0.31]), seed=0)
+    X_test = torch.tensor(np.random.default_rng(4).random((200, 6)))
+    with torch.no_grad():
+        far = model.posterior(X_test)
+        at = model.posterior(torch.tensor(x))
+    assert torch.allclose(far.mean, torch.full_like(far.mean, 0.31))
+    assert float(far.variance.sqrt().median()) >= 0.5
+    assert float(at.variance.sqrt()) <= 0.05

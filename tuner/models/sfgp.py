@@ -61,12 +61,26 @@ def fit_sfgp(
     maxiter: int = DEFAULT_MAXITER,
     prior: str = DEFAULT_PRIOR,
 ) -> SingleTaskGP:
-    """Fit an SFGP by type-II maximum likelihood (MAP with the priors), best of ``restarts``."""
+    """Fit an SFGP by type-II maximum likelihood (MAP with the priors), best of ``restarts``.
+
+    One observation identifies no hyperparameter: the likelihood then only rewards shrinking the
+    signal variance, and the fit predicted that point's value ± 1e-5 everywhere (so the next
+    proposal was any point at all). With one point the model keeps the prior's modes instead,
+    signal variance 1 on BoTorch's scale for a single output (``Standardize`` divides by 1):
+    the prediction is that value, sure only near the point, as BoTorch's default
+    ``SingleTaskGP`` has it (std 0.99 away from the point, measured). It reaches a session's
+    second lap with no baselines (``model_kind="sfgp"``, or the failure-aware guard on the
+    car's laps); the benchmarks never fit one point (stage 1 and the regret trials start
+    from ≥ 2).
+    """
     Xt = as_inputs(X, "X")
     if Xt.shape[0] == 0:
         raise ValueError("an SFGP needs at least one observation")
     Yt = as_targets(Y, "Y", Xt.shape[0])
     model = build_sfgp(Xt, Yt, noise_bounds=noise_bounds, prior=prior)
+    if Xt.shape[0] == 1:
+        model.eval()
+        return model
     base = model.covar_module.base_kernel
     fit_with_restarts(
         model,
