@@ -290,6 +290,25 @@ def test_few_hf_points_keep_the_lf_structure(kind: str, n_lf: int, scale: float,
         assert sd >= 0.1 * scale * lf_spread, (rep, sd, scale * lf_spread)
 
 
+
+@pytest.mark.parametrize(("kind", "units"), [("ar1", 1e-3), ("ar1", 1e4), ("nargp", 1e-3),
+                                             ("nargp", 1e4)])
+def test_few_hf_points_keep_the_lf_structure_in_any_units(kind: str, units: float) -> None:
+    # The priors act on standardised outputs: the same maps in other units (a cost in kJ, an
+    # error in µm) must keep the LF map as they do at the tuner's own scale (J in 0.1–1).
+    X_lf = qmc.Sobol(6, scramble=True, seed=0).random(64)
+    X_test = torch.tensor(np.random.default_rng(9).random((400, 6)))
+    for n_hf, a in ((1, 5.0), (3, 0.3)):
+        X_hf = np.random.default_rng([n_hf, 7]).random((n_hf, 6))
+        Y_hf = units * (a * _lf_cost(X_hf) + 0.02 + 0.01 * X_hf[:, 1])
+        model = fit_model(kind, X_lf, units * _lf_cost(X_lf), X_hf, Y_hf, seed=0)
+        rank, sd = _against_the_lf_map(model, X_test)
+        if kind == "ar1":
+            assert model.rho > 0, (n_hf, model.rho)
+        assert rank >= 0.7, (n_hf, rank)
+        assert sd >= 0.1 * units * a * _lf_cost(X_test.numpy()).std(), (n_hf, sd)
+
+
 def _hartmann3_cost(X: np.ndarray) -> np.ndarray:
     """4 − Hartmann-3: a 3-D cost with four basins, ~[0.1, 4]."""
     A = np.array([[3.0, 10, 30], [0.1, 10, 35], [3.0, 10, 30], [0.1, 10, 35]])

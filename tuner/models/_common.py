@@ -24,6 +24,14 @@ Two prior sets (``prior=`` of every fit function, and of ``fit_model``):
 - ``"paper"``: Gamma(3, 6) on every lengthscale (shape 3, rate 6: mean 0.5, mode 1/3 on the [0,1]
   inputs), as the paper states for its 6-D θ; with it AR1 is the paper's joint fit (see ar1.py).
 
+Units: every prior acts on standardised outputs, so the models read the same maps in any units
+(tests/test_models.py, ``..._in_any_units``: outputs × 1e-3 and × 1e4). The floor is GPyTorch's:
+it rounds every posterior variance up to 1e-10 in the outputs' own units (std 1e-5). Measured on
+a 6-D map of unit spread scaled by c (40 LF, 3 HF): means and stds as at c = 1 to 5 digits for c
+from 1e-2 to 1e6; at 1e-3 NARGP's MC propagation of the floored LF variance moves its std by
+~1 %, at 1e-4 the floor takes every model's std near the data, and below 1e-5 it is all there
+is. J is 0.1–1 by construction.
+
 The "auto" HF side of AR1 and NARGP shares ``HF_RHO_PRIOR`` and ``DELTA_VARIANCE_PRIOR`` and fits on
 the LF data's standardised scale (``FixedStandardize``): a few HF points cannot set a scale.
 """
