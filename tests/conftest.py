@@ -55,16 +55,27 @@ def long_gc_passes() -> Iterator[list[float]]:
         del junk
 
 
-@pytest.fixture(scope="session")
-def emukit_compare():
-    """bench/emukit_compare.py as a module (bench/ holds scripts, not a package): its designs,
-    cases and cache keys, for tests that check against or reuse them. Emukit itself is imported
-    only inside its functions, so loading needs no Emukit."""
+def _bench_script(name: str):
+    """bench/<name>.py as a module (bench/ holds scripts, not a package)."""
     import importlib.util
     from pathlib import Path
 
-    path = Path(__file__).resolve().parents[1] / "bench" / "emukit_compare.py"
-    spec = importlib.util.spec_from_file_location("emukit_compare", path)
+    path = Path(__file__).resolve().parents[1] / "bench" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
+
+
+@pytest.fixture(scope="session")
+def emukit_compare():
+    """bench/emukit_compare.py: its designs, cases and cache keys, for tests that check against
+    or reuse them. Emukit itself is imported only inside its functions, so loading needs no
+    Emukit."""
+    return _bench_script("emukit_compare")
+
+
+@pytest.fixture(scope="session")
+def optimum_basins():
+    """bench/optimum_basins.py: how near the LF sets come to the optima."""
+    return _bench_script("optimum_basins")

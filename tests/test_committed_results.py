@@ -72,3 +72,16 @@ def test_each_emukit_comparison_divides_by_the_cached_emukit_run(path, emukit_co
 def test_emukit_compare_rejects_bad_sizes_with_a_message(text, emukit_compare):
     with pytest.raises(SystemExit, match="--sizes"):
         emukit_compare._sizes(text)
+
+
+def test_the_basin_figures_are_of_the_committed_lf_sets_and_optima(optimum_basins):
+    """optimum_basins.json (README, "Why the regret stays near 0.03") is not stale: its J* are
+    optima.json's and its LF-set distances those of the committed LF sets."""
+    basins = json.loads((RESULTS / "optimum_basins.json").read_text())
+    for name, row in basins["basins"].items():
+        assert row["j_star"] == OPTIMA[name]["cost"], name
+    paths = sorted((RESULTS / "lf").glob("*.json"))
+    assert sorted(basins["lf_sets"]) == [p.name for p in paths]
+    for path in paths:
+        assert basins["lf_sets"][path.name] == pytest.approx(
+            optimum_basins.lf_set_reach(path, OPTIMA)), path.name
