@@ -290,7 +290,6 @@ def test_few_hf_points_keep_the_lf_structure(kind: str, n_lf: int, scale: float,
         assert sd >= 0.1 * scale * lf_spread, (rep, sd, scale * lf_spread)
 
 
-
 @pytest.mark.parametrize(("kind", "units"), [("ar1", 1e-3), ("ar1", 1e4), ("nargp", 1e-3),
                                              ("nargp", 1e4)])
 def test_few_hf_points_keep_the_lf_structure_in_any_units(kind: str, units: float) -> None:

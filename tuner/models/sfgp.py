@@ -63,15 +63,14 @@ def fit_sfgp(
 ) -> SingleTaskGP:
     """Fit an SFGP by type-II maximum likelihood (MAP with the priors), best of ``restarts``.
 
-    One observation identifies no hyperparameter: the likelihood then only rewards shrinking the
-    signal variance, and the fit predicted that point's value ± 1e-5 everywhere (so the next
-    proposal was any point at all). With one point the model keeps the prior's modes instead,
-    signal variance 1 on BoTorch's scale for a single output (``Standardize`` divides by 1):
-    the prediction is that value, sure only near the point, as BoTorch's default
-    ``SingleTaskGP`` has it (std 0.99 away from the point, measured). It reaches a session's
-    second lap with no baselines (``model_kind="sfgp"``, or the failure-aware guard on the
-    car's laps); the benchmarks never fit one point (stage 1 and the regret trials start
-    from ≥ 2).
+    One observation identifies no hyperparameter: its likelihood only rewards shrinking the
+    signal variance, down to a prediction of that value ± 1e-5 everywhere, under which every
+    next proposal looks alike. So with one point the model keeps the prior's modes, signal
+    variance 1 on BoTorch's scale for a single output (``Standardize`` divides by 1): that
+    value, sure only near the point, as BoTorch's default ``SingleTaskGP`` has it (std 0.99
+    away from the point, measured). A session meets this at its second lap when it has no
+    baselines (``model_kind="sfgp"``, or the failure-aware guard on the car's laps); the
+    benchmarks never fit one point (stage 1 and the regret trials start from ≥ 2).
     """
     Xt = as_inputs(X, "X")
     if Xt.shape[0] == 0:
