@@ -4,7 +4,7 @@
 # Usage: bench/demo_under_load.sh [OUT_DIR]   (about 10 min per run on a 2-core machine)
 # The same job on other seeds and without load (issue 12's demo goals on seeds the default
 # demo does not show):
-#   BUSY=0 SEEDS="1 2 3 4" RESULT=bench/results/demo_seeds.json bench/demo_under_load.sh
+#   BUSY=0 SEEDS="0 1 2 3 4" RESULT=bench/results/demo_seeds.json bench/demo_under_load.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-/tmp/demo-under-load}
