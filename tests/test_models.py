@@ -265,29 +265,36 @@ def _against_the_lf_map(model: torch.nn.Module, X_test: torch.Tensor) -> tuple[f
     return float(rank), float(hf.variance.sqrt().median())
 
 
+_FEW_HF_TEST_X = torch.tensor(np.random.default_rng(9).random((400, 6)))
+_LF_SPREAD = float(_lf_cost(_FEW_HF_TEST_X.numpy()).std())
+
+
+def _assert_keeps_the_lf_map(kind: str, n_lf: int, X_hf: np.ndarray, a: float, seed: int,
+                             units: float = 1.0) -> None:
+    """HF = a·LF + a small bias, both in ``units``: the few HF points X_hf must not flatten or
+    flip the LF map (ρ > 0 for AR1, rank ≥ 0.7 against the LF mean, no collapsed std)."""
+    X_lf = qmc.Sobol(6, scramble=True, seed=0).random(n_lf)
+    Y_hf = units * (a * _lf_cost(X_hf) + 0.02 + 0.01 * X_hf[:, 1])
+    model = fit_model(kind, X_lf, units * _lf_cost(X_lf), X_hf, Y_hf, seed=seed)
+    rank, sd = _against_the_lf_map(model, _FEW_HF_TEST_X)
+    if kind == "ar1":
+        assert model.rho > 0, model.rho
+    assert rank >= 0.7, rank
+    # not collapsed: the typical HF uncertainty away from the HF points stays a sizeable
+    # fraction of how much the (scaled) cost varies (the issue saw σ ≈ 1e-5 of it)
+    assert sd >= 0.1 * units * a * _LF_SPREAD, (sd, units * a * _LF_SPREAD)
+
+
 @pytest.mark.parametrize(
     ("kind", "n_lf"), [("ar1", 64), ("ar1", 32), ("nargp", 64)]  # AR1 at 32 < 10·d: refined too
 )
 @pytest.mark.parametrize("scale", [0.6, 1.8])
 @pytest.mark.parametrize("n_hf", [1, 2, 3])
 def test_few_hf_points_keep_the_lf_structure(kind: str, n_lf: int, scale: float, n_hf: int) -> None:
-    # HF = a·LF + a small bias: a handful of HF points must not flatten or flip the LF map (for
-    # NARGP a constant mean made it fall back to the HF data's mean between the points).
-    X_lf = qmc.Sobol(6, scramble=True, seed=0).random(n_lf)
-    bias = lambda X: 0.02 + 0.01 * X[:, 1]
-    X_test = torch.tensor(np.random.default_rng(9).random((400, 6)))
-    lf_spread = _lf_cost(X_test.numpy()).std()
+    # for NARGP a constant mean made it fall back to the HF data's mean between the points
     for rep in range(3):
         X_hf = np.random.default_rng([rep, n_hf]).random((n_hf, 6))
-        Y_hf = scale * _lf_cost(X_hf) + bias(X_hf)
-        model = fit_model(kind, X_lf, _lf_cost(X_lf), X_hf, Y_hf, seed=rep)
-        rank, sd = _against_the_lf_map(model, X_test)
-        if kind == "ar1":
-            assert model.rho > 0, (rep, model.rho)
-        assert rank >= 0.7, (rep, rank)
-        # not collapsed: the typical HF uncertainty away from the HF points stays a sizeable
-        # fraction of how much the (scaled) cost varies (the issue saw σ ≈ 1e-5 of it)
-        assert sd >= 0.1 * scale * lf_spread, (rep, sd, scale * lf_spread)
+        _assert_keeps_the_lf_map(kind, n_lf, X_hf, scale, seed=rep)
 
 
 @pytest.mark.parametrize(("kind", "units"), [("ar1", 1e-3), ("ar1", 1e4), ("nargp", 1e-3),
@@ -295,17 +302,9 @@ def test_few_hf_points_keep_the_lf_structure(kind: str, n_lf: int, scale: float,
 def test_few_hf_points_keep_the_lf_structure_in_any_units(kind: str, units: float) -> None:
     # The priors act on standardised outputs: the same maps in other units (a cost in kJ, an
     # error in µm) must keep the LF map as they do at the tuner's own scale (J in 0.1–1).
-    X_lf = qmc.Sobol(6, scramble=True, seed=0).random(64)
-    X_test = torch.tensor(np.random.default_rng(9).random((400, 6)))
     for n_hf, a in ((1, 5.0), (3, 0.3)):
         X_hf = np.random.default_rng([n_hf, 7]).random((n_hf, 6))
-        Y_hf = units * (a * _lf_cost(X_hf) + 0.02 + 0.01 * X_hf[:, 1])
-        model = fit_model(kind, X_lf, units * _lf_cost(X_lf), X_hf, Y_hf, seed=0)
-        rank, sd = _against_the_lf_map(model, X_test)
-        if kind == "ar1":
-            assert model.rho > 0, (n_hf, model.rho)
-        assert rank >= 0.7, (n_hf, rank)
-        assert sd >= 0.1 * units * a * _lf_cost(X_test.numpy()).std(), (n_hf, sd)
+        _assert_keeps_the_lf_map(kind, 64, X_hf, a, seed=0, units=units)
 
 
 def _hartmann3_cost(X: np.ndarray) -> np.ndarray:
