@@ -44,6 +44,9 @@ def register(bsub: argparse._SubParsersAction) -> None:
                      help="the models' prior set: auto (default) or the paper's exact settings")
     reg.add_argument("--replot", action="store_true",
                      help="only redraw the PNGs from an existing --out JSON")
+    reg.add_argument("--update", action="store_true",
+                     help="re-run only the given methods and studies, keep the other traces of "
+                     "the existing --out (and its summary and failures) and redraw the PNGs")
     add_output_args(reg, "regret.json", run)
 
 
@@ -118,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"wrote {png}", file=sys.stderr)
         return 0
     j_star = nominal_optimum()
+    kept = _kept_result(args, out, j_star) if args.update else None
     hf = sim_objective("nominal")
     result: dict = {}
     shared_sfgp = None  # SFGP ignores LF data: one run serves every study
@@ -150,15 +154,15 @@ def run(args: argparse.Namespace) -> int:
         failures[s] = failed
     meta = {"j_star_nominal": j_star, "proposal_seconds_median": timing, "trials": args.trials,
             "n_init": args.n_init, "n_hf": args.n_hf, "seed": args.seed, "prior": args.prior,
-            "summary": {s: summarise(r) for s, r in result.items()},
             "command": _command(args, studies, methods)}
+    if kept is not None:
+        result, meta, failures = merge_update(kept, (result, meta, failures))
+    meta["summary"] = {s: summarise(r) for s, r in result.items()}
     meta["failed_proposals_total"] = {s: {m: int(sum(v)) for m, v in f.items()}
                                       for s, f in failures.items()}
     pngs = plot_regret_pngs(result, out)
-    summary_path = out.with_name(out.stem + "_summary.json")
+    summary_path, failures_path = _side_files(out)
     summary_path.write_text(json.dumps(meta, indent=2) + "\n")
-    failures_path = out.with_name("failures.json" if out.stem == "regret"
-                                  else out.stem + "_failures.json")
     failures_path.write_text(json.dumps(failures, indent=2) + "\n")
     if not args.json:
         for s, summ in meta["summary"].items():
@@ -168,6 +172,47 @@ def run(args: argparse.Namespace) -> int:
     print(f"wrote {', '.join(map(str, pngs))}, {summary_path} and {failures_path}",
           file=sys.stderr)
     return 0
+
+
+def _side_files(out: Path) -> tuple[Path, Path]:
+    """The summary and failed-proposal files written beside ``out``."""
+    return (out.with_name(out.stem + "_summary.json"),
+            out.with_name("failures.json" if out.stem == "regret" else out.stem + "_failures.json"))
+
+
+def _kept_result(args: argparse.Namespace, out: Path, j_star: float) -> tuple[dict, dict, dict]:
+    """``--update``: the existing result, summary and failures, checked before any work to be of
+    the same protocol, so that the traces kept and the traces re-run stand in one figure."""
+    files = (out, *_side_files(out))
+    try:
+        result, meta, failures = (json.loads(f.read_text()) for f in files)
+    except (OSError, ValueError) as exc:
+        raise UserError(f"--update: cannot read the existing result: {exc}") from None
+    for key in ("trials", "n_init", "n_hf", "seed", "prior"):
+        if meta.get(key) != getattr(args, key):
+            raise UserError(f"--update: {out} was made with --{key.replace('_', '-')} "
+                            f"{meta.get(key)}, not {getattr(args, key)}")
+    if meta.get("j_star_nominal") != j_star:
+        raise UserError(f"--update: {out} was scored against J* = {meta.get('j_star_nominal')}, "
+                        f"optima.json now has {j_star}: re-run every method")
+    return result, meta, failures
+
+
+def merge_update(kept: tuple[dict, dict, dict], new: tuple[dict, dict, dict]
+                 ) -> tuple[dict, dict, dict]:
+    """(result, summary, failures) of ``--update``: the re-run traces replace their own, the
+    others stay; the summary keeps the first run's command and lists the updates after it.
+    The caller recomputes the summary's medians and totals from the merged result."""
+    old_result, old_meta, old_failures = (json.loads(json.dumps(part)) for part in kept)
+    new_result, new_meta, new_failures = new
+    for old, fresh in ((old_result, new_result), (old_failures, new_failures),
+                       (old_meta["proposal_seconds_median"], new_meta["proposal_seconds_median"])):
+        for study, per_method in fresh.items():
+            old.setdefault(study, {}).update(per_method)
+    meta = {**new_meta, "proposal_seconds_median": old_meta["proposal_seconds_median"],
+            "command": old_meta["command"],
+            "updates": old_meta.get("updates", []) + [new_meta["command"] + " --update"]}
+    return old_result, meta, old_failures
 
 
 def plot_regret_pngs(result: dict, out: Path) -> list[Path]:

@@ -1,0 +1,57 @@
+"""`hil-tune bench regret --update` re-runs some methods into a committed result and keeps the
+others' traces, so one method's change does not re-run every method's trials."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from hil_bridge.cli import main
+
+ROOT = Path(__file__).resolve().parents[1]
+SMALL = ["--studies", "study1", "--trials", "1", "--n-hf", "3"]
+
+
+def _files(out: Path) -> tuple[dict, dict, dict]:
+    return tuple(json.loads(p.read_text()) for p in
+                 (out, out.with_name("r_summary.json"), out.with_name("r_failures.json")))
+
+
+def test_update_adds_a_method_and_keeps_the_others_traces(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(ROOT)  # the LF sets and optima.json are read from bench/results/
+    out = tmp_path / "r.json"
+    assert main(["bench", "regret", *SMALL, "--methods", "sfgp", "--out", str(out)]) == 0
+    first, first_meta, _ = _files(out)
+    # the kept method's trace is made different from what a re-run would give, so that keeping
+    # it cannot be confused with running it again
+    first["study1"]["sfgp"][0][-1] = -1.0
+    out.write_text(json.dumps(first))
+
+    assert main(["bench", "regret", *SMALL, "--methods", "ar1", "--out", str(out),
+                 "--update"]) == 0
+    result, meta, failures = _files(out)
+    assert result["study1"]["sfgp"] == first["study1"]["sfgp"]
+    assert len(result["study1"]["ar1"]) == 1 and len(result["study1"]["ar1"][0]) == 3
+    assert set(meta["summary"]["study1"]) == {"sfgp", "ar1"}
+    assert set(failures["study1"]) == set(meta["failed_proposals_total"]["study1"]) == {
+        "sfgp", "ar1"}
+    assert set(meta["proposal_seconds_median"]["study1"]) == {"sfgp", "ar1"}
+    assert meta["command"] == first_meta["command"]
+    assert meta["updates"] == [
+        "hil-tune bench regret --studies study1 --methods ar1 --trials 1 --n-hf 3 --update"]
+    capsys.readouterr()
+
+    before = out.read_text()
+    assert main(["bench", "regret", "--studies", "study1", "--trials", "2", "--n-hf", "3",
+                 "--methods", "ar1", "--out", str(out), "--update"]) == 2
+    assert "--update: " in (err := capsys.readouterr().err) and "--trials 1, not 2" in err
+    assert out.read_text() == before  # refused before any work, nothing rewritten
+
+
+def test_update_without_an_existing_result_says_so(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(ROOT)
+    out = tmp_path / "r.json"
+    assert main(["bench", "regret", *SMALL, "--methods", "ar1", "--out", str(out),
+                 "--update"]) == 2
+    assert "--update: cannot read the existing result" in capsys.readouterr().err
+    assert not out.exists()
