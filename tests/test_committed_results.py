@@ -85,3 +85,26 @@ def test_the_basin_figures_are_of_the_committed_lf_sets_and_optima(optimum_basin
     for path in paths:
         assert basins["lf_sets"][path.name] == pytest.approx(
             optimum_basins.lf_set_reach(path, OPTIMA)), path.name
+
+
+@pytest.mark.parametrize("name", ["regret", "regret_seed1", "regret_d", "regret_d_seed1"])
+def test_each_regret_summary_is_that_of_its_traces(name):
+    # --update merges re-run methods into a committed result: its medians, failure totals and
+    # J* must still be those of the traces beside them, with every method at one protocol.
+    from tuner.bench.regret import summarise
+
+    result = json.loads((RESULTS / f"{name}.json").read_text())
+    meta = json.loads((RESULTS / f"{name}_summary.json").read_text())
+    failures = json.loads((RESULTS / ("failures.json" if name == "regret"
+                                      else f"{name}_failures.json")).read_text())
+    assert meta["j_star_nominal"] == OPTIMA["nominal"]["cost"]
+    assert meta["summary"] == {s: summarise(r) for s, r in result.items()}
+    assert meta["failed_proposals_total"] == {s: {m: sum(v) for m, v in f.items()}
+                                              for s, f in failures.items()}
+    for study, runs in result.items():
+        assert set(runs) == set(failures[study])
+        for m, traces in runs.items():
+            assert len(traces) == len(failures[study][m]) == meta["trials"]
+            assert all(len(t) == meta["n_hf"] for t in traces)
+            assert all(np.all(np.diff(t) <= 0) for t in traces)  # best so far
+            assert all(0 <= f <= meta["n_hf"] - meta["n_init"] for f in failures[study][m])
