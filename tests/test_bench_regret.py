@@ -7,14 +7,14 @@ import json
 from pathlib import Path
 
 from hil_bridge.cli import main
+from hil_bridge.commands.bench.regret import result_files
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["--studies", "study1", "--trials", "1", "--n-hf", "3"]
 
 
 def _files(out: Path) -> tuple[dict, dict, dict]:
-    return tuple(json.loads(p.read_text()) for p in
-                 (out, out.with_name("r_summary.json"), out.with_name("r_failures.json")))
+    return tuple(json.loads(p.read_text()) for p in (out, *result_files(out)))
 
 
 def test_update_adds_a_method_and_keeps_the_others_traces(tmp_path, monkeypatch, capsys):

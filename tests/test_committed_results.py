@@ -91,12 +91,11 @@ def test_the_basin_figures_are_of_the_committed_lf_sets_and_optima(optimum_basin
 def test_each_regret_summary_is_that_of_its_traces(name):
     # --update merges re-run methods into a committed result: its medians, failure totals and
     # J* must still be those of the traces beside them, with every method at one protocol.
+    from hil_bridge.commands.bench.regret import result_files
     from tuner.bench.regret import summarise
 
-    result = json.loads((RESULTS / f"{name}.json").read_text())
-    meta = json.loads((RESULTS / f"{name}_summary.json").read_text())
-    failures = json.loads((RESULTS / ("failures.json" if name == "regret"
-                                      else f"{name}_failures.json")).read_text())
+    out = RESULTS / f"{name}.json"
+    result, meta, failures = (json.loads(p.read_text()) for p in (out, *result_files(out)))
     assert meta["j_star_nominal"] == OPTIMA["nominal"]["cost"]
     assert meta["summary"] == {s: summarise(r) for s, r in result.items()}
     assert meta["failed_proposals_total"] == {s: {m: sum(v) for m, v in f.items()}

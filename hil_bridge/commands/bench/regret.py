@@ -156,12 +156,12 @@ def run(args: argparse.Namespace) -> int:
             "n_init": args.n_init, "n_hf": args.n_hf, "seed": args.seed, "prior": args.prior,
             "command": _command(args, studies, methods)}
     if kept is not None:
-        result, meta, failures = merge_update(kept, (result, meta, failures))
+        result, meta, failures = _merge_update(kept, (result, meta, failures))
     meta["summary"] = {s: summarise(r) for s, r in result.items()}
     meta["failed_proposals_total"] = {s: {m: int(sum(v)) for m, v in f.items()}
                                       for s, f in failures.items()}
     pngs = plot_regret_pngs(result, out)
-    summary_path, failures_path = _side_files(out)
+    summary_path, failures_path = result_files(out)
     summary_path.write_text(json.dumps(meta, indent=2) + "\n")
     failures_path.write_text(json.dumps(failures, indent=2) + "\n")
     if not args.json:
@@ -174,8 +174,8 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _side_files(out: Path) -> tuple[Path, Path]:
-    """The summary and failed-proposal files written beside ``out``."""
+def result_files(out: Path) -> tuple[Path, Path]:
+    """The summary and failed-proposal files that a result ``out`` has beside it."""
     return (out.with_name(out.stem + "_summary.json"),
             out.with_name("failures.json" if out.stem == "regret" else out.stem + "_failures.json"))
 
@@ -183,7 +183,7 @@ def _side_files(out: Path) -> tuple[Path, Path]:
 def _kept_result(args: argparse.Namespace, out: Path, j_star: float) -> tuple[dict, dict, dict]:
     """``--update``: the existing result, summary and failures, checked before any work to be of
     the same protocol, so that the traces kept and the traces re-run stand in one figure."""
-    files = (out, *_side_files(out))
+    files = (out, *result_files(out))
     try:
         result, meta, failures = (json.loads(f.read_text()) for f in files)
     except (OSError, ValueError) as exc:
@@ -198,12 +198,12 @@ def _kept_result(args: argparse.Namespace, out: Path, j_star: float) -> tuple[di
     return result, meta, failures
 
 
-def merge_update(kept: tuple[dict, dict, dict], new: tuple[dict, dict, dict]
+def _merge_update(kept: tuple[dict, dict, dict], new: tuple[dict, dict, dict]
                  ) -> tuple[dict, dict, dict]:
     """(result, summary, failures) of ``--update``: the re-run traces replace their own, the
     others stay; the summary keeps the first run's command and lists the updates after it.
     The caller recomputes the summary's medians and totals from the merged result."""
-    old_result, old_meta, old_failures = (json.loads(json.dumps(part)) for part in kept)
+    old_result, old_meta, old_failures = kept
     new_result, new_meta, new_failures = new
     for old, fresh in ((old_result, new_result), (old_failures, new_failures),
                        (old_meta["proposal_seconds_median"], new_meta["proposal_seconds_median"])):
