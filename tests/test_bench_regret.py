@@ -6,6 +6,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
+
 from hil_bridge.cli import main
 from hil_bridge.commands.bench.regret import result_files
 
@@ -55,3 +57,18 @@ def test_update_without_an_existing_result_says_so(tmp_path, monkeypatch, capsys
                  "--update"]) == 2
     assert "--update: cannot read the existing result" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_the_median_interval_covers_the_median_as_often_as_it_says():
+    # The interval is what a reader of a 10-trial regret median compares methods by, so its
+    # stated coverage must be the true one on a skewed distribution with a known median.
+    from tuner.bench.regret import median_interval
+
+    rng = np.random.default_rng(0)
+    for n, stated in ((10, 1 - 22 / 1024), (5, 1 - 2 / 32)):
+        hits, reps = 0, 4000
+        for _ in range(reps):
+            lo, hi, cover = median_interval(rng.exponential(size=n))
+            hits += lo <= np.log(2) <= hi  # the exponential's median
+        assert cover == stated
+        assert abs(hits / reps - stated) < 0.015

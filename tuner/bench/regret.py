@@ -128,14 +128,32 @@ def _regret_study(hf_lap, X_lf, Y_lf, j_star, methods, trials, n_init, n_hf, see
     return out
 
 
+def median_interval(values: Sequence[float], coverage: float = 0.95) -> tuple[float, float, float]:
+    """A distribution-free interval for the median and its exact coverage: the order statistics
+    x(k) and x(n+1-k) with the largest k whose binomial coverage is still ``coverage`` (k = 1 when
+    none is; 10 trials give x(2)..x(9) at 97.9 %). Ten trials' medians move by a few 1e-3 between
+    machines, so a difference between methods means little unless it leaves this interval."""
+    from scipy.stats import binom
+
+    x, n = np.sort(np.asarray(values, dtype=float)), len(values)
+    k = 1
+    while k + 1 <= n // 2 and 1 - 2 * binom.cdf(k, n, 0.5) >= coverage:
+        k += 1
+    return float(x[k - 1]), float(x[n - k]), float(1 - 2 * binom.cdf(k - 1, n, 0.5))
+
+
 def summarise(study: dict[str, Any], at: Sequence[int] = (5, 10, 20)) -> dict[str, Any]:
-    """Median (and min/max) regret after q HF evaluations, per method."""
+    """Median (with its distribution-free interval, and min/max) regret after q HF evaluations,
+    per method."""
     res: dict[str, Any] = {}
     for m, runs in study.items():
         if m.startswith("_"):
             continue
         arr = np.asarray(runs)
-        res[m] = {str(q): {"median": float(np.median(arr[:, q - 1])),
-                           "min": float(arr[:, q - 1].min()), "max": float(arr[:, q - 1].max())}
-                  for q in at if q <= arr.shape[1]}
+        res[m] = {}
+        for q in (q for q in at if q <= arr.shape[1]):
+            lo, hi, cover = median_interval(arr[:, q - 1])
+            res[m][str(q)] = {"median": float(np.median(arr[:, q - 1])), "interval": [lo, hi],
+                              "interval_coverage": cover,
+                              "min": float(arr[:, q - 1].min()), "max": float(arr[:, q - 1].max())}
     return res
