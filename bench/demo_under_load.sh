@@ -14,7 +14,7 @@ result=${RESULT:-bench/results/demo_under_load.json}
 mkdir -p "$out"
 pids=()
 for _ in $(seq 1 "$busy"); do python3 -c "while True: pass" & pids+=($!); done
-trap 'if [ -n "${pids[*]:-}" ]; then kill ${pids[*]} 2>/dev/null; fi' EXIT  # BUSY=0: none
+trap 'kill ${pids[*]:-} 2>/dev/null || true' EXIT  # BUSY=0: no pids, kill's usage error
 for i in $seeds; do
   rm -rf "$out/run$i"
   .venv/bin/hil-tune demo --out "$out/run$i" --seed "$i" > "$out/run$i.log" 2>&1

@@ -9,21 +9,17 @@ from pathlib import Path
 import numpy as np
 
 from hil_bridge.cli import main
-from hil_bridge.commands.bench.regret import result_files
+from hil_bridge.commands.bench.regret import read_result
 
 ROOT = Path(__file__).resolve().parents[1]
 SMALL = ["--studies", "study1", "--trials", "1", "--n-hf", "3"]
-
-
-def _files(out: Path) -> tuple[dict, dict, dict]:
-    return tuple(json.loads(p.read_text()) for p in (out, *result_files(out)))
 
 
 def test_update_adds_a_method_and_keeps_the_others_traces(tmp_path, monkeypatch, capsys):
     monkeypatch.chdir(ROOT)  # the LF sets and optima.json are read from bench/results/
     out = tmp_path / "r.json"
     assert main(["bench", "regret", *SMALL, "--methods", "sfgp", "--out", str(out)]) == 0
-    first, first_meta, _ = _files(out)
+    first, first_meta, _ = read_result(out)
     # the kept method's trace is made different from what a re-run would give, so that keeping
     # it cannot be confused with running it again
     first["study1"]["sfgp"][0][-1] = -1.0
@@ -31,7 +27,7 @@ def test_update_adds_a_method_and_keeps_the_others_traces(tmp_path, monkeypatch,
 
     assert main(["bench", "regret", *SMALL, "--methods", "ar1", "--out", str(out),
                  "--update"]) == 0
-    result, meta, failures = _files(out)
+    result, meta, failures = read_result(out)
     assert result["study1"]["sfgp"] == first["study1"]["sfgp"]
     assert len(result["study1"]["ar1"]) == 1 and len(result["study1"]["ar1"][0]) == 3
     assert set(meta["summary"]["study1"]) == {"sfgp", "ar1"}

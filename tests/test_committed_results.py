@@ -91,15 +91,13 @@ def test_the_basin_figures_are_of_the_committed_lf_sets_and_optima(optimum_basin
 def test_each_regret_summary_is_that_of_its_traces(name):
     # --update merges re-run methods into a committed result: its medians, failure totals and
     # J* must still be those of the traces beside them, with every method at one protocol.
-    from hil_bridge.commands.bench.regret import result_files
-    from tuner.bench.regret import summarise
+    from hil_bridge.commands.bench.regret import derived_summary, read_result
 
-    out = RESULTS / f"{name}.json"
-    result, meta, failures = (json.loads(p.read_text()) for p in (out, *result_files(out)))
+    result, meta, failures = read_result(RESULTS / f"{name}.json")
     assert meta["j_star_nominal"] == OPTIMA["nominal"]["cost"]
-    assert meta["summary"] == {s: summarise(r) for s, r in result.items()}
-    assert meta["failed_proposals_total"] == {s: {m: sum(v) for m, v in f.items()}
-                                              for s, f in failures.items()}
+    derived = derived_summary(result, failures)
+    assert meta["summary"] == derived["summary"]
+    assert meta["failed_proposals_total"] == derived["failed_proposals_total"]
     for study, runs in result.items():
         assert set(runs) == set(failures[study])
         for m, traces in runs.items():

@@ -151,9 +151,12 @@ def summarise(study: dict[str, Any], at: Sequence[int] = (5, 10, 20)) -> dict[st
             continue
         arr = np.asarray(runs)
         res[m] = {}
-        for q in (q for q in at if q <= arr.shape[1]):
-            lo, hi, cover = median_interval(arr[:, q - 1])
-            res[m][str(q)] = {"median": float(np.median(arr[:, q - 1])), "interval": [lo, hi],
+        for q in at:
+            if q > arr.shape[1]:
+                continue
+            after_q = arr[:, q - 1]
+            lo, hi, cover = median_interval(after_q)
+            res[m][str(q)] = {"median": float(np.median(after_q)), "interval": [lo, hi],
                               "interval_coverage": cover,
-                              "min": float(arr[:, q - 1].min()), "max": float(arr[:, q - 1].max())}
+                              "min": float(after_q.min()), "max": float(after_q.max())}
     return res

@@ -100,7 +100,7 @@ def _command(args: argparse.Namespace, studies: list[str], methods: list[str]) -
 def run(args: argparse.Namespace) -> int:
     from hil_bridge.cliargs import check_scenario
     from hil_bridge.sim_objective import sim_objective
-    from tuner.bench.regret import LABELS, METHODS, regret_study, summarise
+    from tuner.bench.regret import LABELS, METHODS, regret_study
     from tuner.feasibility import feasibility_target
 
     if args.fig7 and args.out is None:
@@ -157,9 +157,7 @@ def run(args: argparse.Namespace) -> int:
             "command": _command(args, studies, methods)}
     if kept is not None:
         result, meta, failures = _merge_update(kept, (result, meta, failures))
-    meta["summary"] = {s: summarise(r) for s, r in result.items()}
-    meta["failed_proposals_total"] = {s: {m: int(sum(v)) for m, v in f.items()}
-                                      for s, f in failures.items()}
+    meta.update(derived_summary(result, failures))
     pngs = plot_regret_pngs(result, out)
     summary_path, failures_path = result_files(out)
     summary_path.write_text(json.dumps(meta, indent=2) + "\n")
@@ -180,12 +178,26 @@ def result_files(out: Path) -> tuple[Path, Path]:
             out.with_name("failures.json" if out.stem == "regret" else out.stem + "_failures.json"))
 
 
+def read_result(out: Path) -> tuple[dict, dict, dict]:
+    """A regret result's traces, summary and failed proposals, as ``run`` wrote them."""
+    result, meta, failures = (json.loads(f.read_text()) for f in (out, *result_files(out)))
+    return result, meta, failures
+
+
+def derived_summary(result: dict, failures: dict) -> dict:
+    """The summary's fields that follow from the traces and failures: medians and totals."""
+    from tuner.bench.regret import summarise
+
+    return {"summary": {s: summarise(r) for s, r in result.items()},
+            "failed_proposals_total": {s: {m: int(sum(v)) for m, v in f.items()}
+                                       for s, f in failures.items()}}
+
+
 def _kept_result(args: argparse.Namespace, out: Path, j_star: float) -> tuple[dict, dict, dict]:
     """``--update``: the existing result, summary and failures, checked before any work to be of
     the same protocol, so that the traces kept and the traces re-run stand in one figure."""
-    files = (out, *result_files(out))
     try:
-        result, meta, failures = (json.loads(f.read_text()) for f in files)
+        result, meta, failures = read_result(out)
     except (OSError, ValueError) as exc:
         raise UserError(f"--update: cannot read the existing result: {exc}") from None
     for key in ("trials", "n_init", "n_hf", "seed", "prior"):
