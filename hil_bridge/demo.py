@@ -145,17 +145,15 @@ async def run_stage2(session, s: DemoSettings, proposer) -> None:
             await client.close()
 
 
-def report(session, s: DemoSettings, wall: float) -> dict[str, Any]:
-    from hil_bridge.plots import plot_cost_per_query, plot_sim_vs_true
-    from hil_bridge.sim_objective import sim_cost
-
+def outcome_summary(session) -> dict[str, Any]:
+    """What a demo session achieved: best proposal, the baselines, failures, lost laps, and the
+    first proposal better than both baselines (issue 12's demo goals). Shared by the report and
+    ``hil-tune bench demo-goals``."""
     trials = session.trials()
     props = [t for t in trials if t.kind == "proposal"]
     base = {t.kind: t for t in trials if t.kind.startswith("baseline") and t.status in OUTCOMES}
     done = [t for t in props if t.status in OUTCOMES]  # the laps driven to an outcome
     lost = [t for t in trials if t.status in ("invalid", "abandoned", "interrupted")]
-    sim = sim_cost(LF_SCENARIO)
-    sim_costs = sim(np.array([t.theta for t in trials]))
     best = min((t for t in props if t.status == "completed"), key=lambda t: t.cost, default=None)
 
     def row(t):
@@ -171,6 +169,34 @@ def report(session, s: DemoSettings, wall: float) -> dict[str, Any]:
         "invalid_or_abandoned": len(lost),
         "lost_laps": [{"trial": t.number, "kind": t.kind, "status": t.status,
                        "why": t.note or t.status} for t in lost],
+    }
+    refs = baseline_costs(summary)
+    if best is not None and refs:
+        summary["best_beats_both_baselines"] = all(best.cost < c for c in refs.values() if c is not None)
+        first = next((i + 1 for i, t in enumerate(done)
+                      if t.status == "completed" and all(t.cost < c for c in refs.values() if c)), None)
+        summary["first_lap_better_than_both"] = first
+    return summary
+
+
+def baseline_costs(summary: dict[str, Any]) -> dict[str, float | None]:
+    """The baselines' J by label (those driven), from :func:`outcome_summary`."""
+    return {k: v["cost"] for k, v in (("manual", summary["baseline_manual"]),
+                                      ("best from sim", summary["baseline_sim"])) if v}
+
+
+def report(session, s: DemoSettings, wall: float) -> dict[str, Any]:
+    from hil_bridge.plots import plot_cost_per_query, plot_sim_vs_true
+    from hil_bridge.sim_objective import sim_cost
+
+    trials = session.trials()
+    props = [t for t in trials if t.kind == "proposal"]
+    done = [t for t in props if t.status in OUTCOMES]
+    sim_costs = sim_cost(LF_SCENARIO)(np.array([t.theta for t in trials]))
+    outcome = outcome_summary(session)
+    summary = {
+        **{k: outcome[k] for k in ("best", "baseline_manual", "baseline_sim", "laps", "failures",
+                                   "invalid_or_abandoned", "lost_laps")},
         "failure_handling": session.config.failure_handling,
         "p_min": session.config.p_min if session.config.failure_handling == "aware" else None,
         # what the feasibility model predicted for each lap, against what the lap did
@@ -181,16 +207,11 @@ def report(session, s: DemoSettings, wall: float) -> dict[str, Any]:
         "car": CAR_SCENARIO,
         "lf_scenario": LF_SCENARIO,
         "session": str(s.session),
+        **{k: outcome[k] for k in ("best_beats_both_baselines", "first_lap_better_than_both")
+           if k in outcome},
     }
-    refs = {k: v["cost"] for k, v in (("manual", summary["baseline_manual"]),
-                                      ("best from sim", summary["baseline_sim"])) if v}
-    if best is not None and refs:
-        summary["best_beats_both_baselines"] = all(best.cost < c for c in refs.values() if c is not None)
-        first = next((i + 1 for i, t in enumerate(done)
-                      if t.status == "completed" and all(t.cost < c for c in refs.values() if c)), None)
-        summary["first_lap_better_than_both"] = first
     plot_sim_vs_true(trials, sim_costs, s.out / "fig8_sim_vs_true.png")
-    plot_cost_per_query(props, refs, s.out / "fig9_cost_per_query.png")
+    plot_cost_per_query(props, baseline_costs(summary), s.out / "fig9_cost_per_query.png")
     table = tab3(summary)
     (s.out / "tab3.md").write_text(table + "\n")
     (s.out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")

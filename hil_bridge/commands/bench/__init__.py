@@ -8,12 +8,20 @@ from __future__ import annotations
 
 import argparse
 
-from hil_bridge.commands.bench import bridge, durability, latency, optima, regret, sim_speed
+from hil_bridge.commands.bench import (
+    bridge,
+    demo_goals,
+    durability,
+    latency,
+    optima,
+    regret,
+    sim_speed,
+)
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("bench", help="run a benchmark and write its JSON result",
                        description="Benchmarks (results go to bench/results/ by default).")
     bsub = p.add_subparsers(dest="bench", metavar="BENCH", required=True)
-    for module in (sim_speed, optima, regret, latency, bridge, durability):
+    for module in (sim_speed, optima, regret, demo_goals, latency, bridge, durability):
         module.register(bsub)

@@ -1,5 +1,6 @@
-"""What every benchmark command shares: the results folder, ``--out`` / ``--json``, and
-writing the result — with the output path checked before the benchmark runs, not after."""
+"""What every benchmark command shares: the results folder, ``--out`` / ``--json``, writing the
+result — with the output path checked before the benchmark runs, not after — and the optima
+(J*) the regret and demo benchmarks measure against."""
 
 from __future__ import annotations
 
@@ -10,6 +11,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from hil_bridge.cliargs import print_json, writable_path
+from hil_bridge.errors import UserError
 
 RESULTS = Path("bench/results")
 
@@ -34,3 +36,16 @@ def write_result(args: argparse.Namespace, result: dict) -> None:
         print_json(result)
     else:
         print(f"wrote {out}", file=sys.stderr)
+
+
+def optimum_cost(scenario: str) -> float:
+    """J* of ``scenario`` from bench/results/optima.json, or a UserError saying how to make it."""
+    path = RESULTS / "optima.json"
+    if not path.is_file():
+        raise UserError(f"no {path} under {Path.cwd()}: run the benchmarks from the repository "
+                        "root, or `hil-tune bench optima` first")
+    try:
+        return float(json.loads(path.read_text())[scenario]["cost"])
+    except (OSError, KeyError, ValueError):
+        raise UserError(f"{path} has no {scenario} optimum: run `hil-tune bench optima` "
+                        "first") from None

@@ -12,7 +12,13 @@ import sys
 from pathlib import Path
 
 from dbc.argtypes import int_at_least
-from hil_bridge.commands.bench.output import RESULTS, add_output_args, out_path, write_result
+from hil_bridge.commands.bench.lf_sets import lf_dataset
+from hil_bridge.commands.bench.output import (
+    add_output_args,
+    optimum_cost,
+    out_path,
+    write_result,
+)
 from hil_bridge.errors import UserError
 
 FIG6 = ("study1", "study2", "study3")
@@ -48,33 +54,6 @@ def register(bsub: argparse._SubParsersAction) -> None:
                      help="re-run only the given methods and studies, keep the other traces of "
                      "the existing --out (and its summary and failures) and redraw the PNGs")
     add_output_args(reg, "regret.json", run)
-
-
-def lf_dataset(scenario: str, seed: int):
-    """Stage 1 on ``scenario`` — computed once per (scenario, seed), cached under bench/results/lf/."""
-    from hil_bridge.sim_objective import sim_objective
-    from tuner.lf_dataset import LFDataset
-    from tuner.stage1 import run_stage1
-
-    path = RESULTS / "lf" / f"{scenario}_seed{seed}.json"
-    if path.exists():
-        return LFDataset.load(path)
-    print(f"[regret] stage 1 on {scenario} (seed {seed}) …", file=sys.stderr, flush=True)
-    lf = run_stage1(sim_objective(scenario), seed=seed, scenario=scenario)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    lf.save(path)
-    return lf
-
-
-def nominal_optimum() -> float:
-    path = RESULTS / "optima.json"
-    if not path.is_file():
-        raise UserError(f"no {path} under {Path.cwd()}: run the benchmarks from the repository "
-                        "root, or `hil-tune bench optima` first")
-    try:
-        return float(json.loads(path.read_text())["nominal"]["cost"])
-    except (OSError, KeyError, ValueError):
-        raise UserError(f"{path} has no nominal optimum: run `hil-tune bench optima` first") from None
 
 
 def _names(text: str, what: str) -> list[str]:
@@ -120,7 +99,7 @@ def run(args: argparse.Namespace) -> int:
         for png in plot_regret_pngs(result, out):
             print(f"wrote {png}", file=sys.stderr)
         return 0
-    j_star = nominal_optimum()
+    j_star = optimum_cost("nominal")
     kept = _kept_result(args, out, j_star) if args.update else None
     hf = sim_objective("nominal")
     result: dict = {}
