@@ -9,7 +9,6 @@ import sys
 from dbc.argtypes import int_at_least
 from hil_bridge.commands.bench.lf_sets import lf_dataset
 from hil_bridge.commands.bench.output import add_output_args, optimum_cost, out_path, write_result
-from hil_bridge.errors import UserError
 from hil_bridge.sim_objective import LF_SCENARIO
 
 
@@ -50,8 +49,6 @@ def run(args: argparse.Namespace) -> int:
 
     out_path(args)
     j_star = optimum_cost(DEFAULT_SCENARIO)
-    if not args.seeds:
-        raise UserError("--seeds: give at least one seed")
     res = run_demo_goals(args.seeds, args.laps, j_star, lambda seed: lf_dataset(LF_SCENARIO, seed),
                          progress=lambda msg: print(msg, file=sys.stderr, flush=True))
     res["command"] = (f"hil-tune bench demo-goals --seeds {','.join(map(str, args.seeds))} "
