@@ -1,5 +1,6 @@
 """`hil-tune bench demo-goals`: the demo's session with laps simulated in-process must be the
-demo's session (same θ, same J, same outcomes), and count the issue's goals right."""
+demo's session (its baselines' and first proposal's J, to the bus's resolution), and count the
+issue's goals right."""
 
 import json
 
