@@ -8,7 +8,8 @@ stage-1 data, the two baselines, :meth:`tuner.session.Session.propose` and what
 :meth:`~tuner.session.Session.tell` records — and the bus only carries θ and telemetry. Here the
 same session (a real SQLite file, the demo's configuration) gets each lap from the simulated
 ECU's plant on its day (``simulate_scenario(θ, "test-vehicle", days=1)``): about a minute a seed.
-The ECU steps the same model one car at a time (``SingleLap``); J agrees to about 1e-6.
+One θ runs on ``SingleLap``, the stepping the ECU uses; the bridge's J, from telemetry at the
+DBC's signal resolution, differs by about 1e-6.
 
 Also reported: how the model's prediction at each completed proposal compares with the lap
 (z = (J − mean) / std), the measure behind the optimism noted in the README.
