@@ -62,9 +62,9 @@ def run_session(session, laps: int) -> None:
 def seed_row(session, j_star: float) -> dict[str, Any]:
     """One seed's goals and calibration, from its finished session."""
     out = outcome_summary(session)
-    props = [t for t in session.trials() if t.kind == "proposal" and t.status == "completed"]
+    props = [t for t in session.trials() if t.kind == "proposal"]
     z = [(t.cost - t.pred_mean) / t.pred_std for t in props
-         if t.pred_mean is not None and t.pred_std]
+         if t.status == "completed" and t.pred_mean is not None and t.pred_std]
     best = out["best"]["cost"] if out["best"] else None
     return {
         "failures": out["failures"],
@@ -73,7 +73,7 @@ def seed_row(session, j_star: float) -> dict[str, Any]:
                            for k in ("baseline_manual", "baseline_sim")},
         "best_cost": best,
         "best_over_j_star": None if best is None else best / j_star,
-        "costs": [t.model_cost for t in session.trials() if t.kind == "proposal"],
+        "costs": [t.model_cost for t in props],
         "z_mean": float(np.mean(z)) if z else None,
         "z_above_share": float(np.mean(np.array(z) > 0)) if z else None,
     }

@@ -172,10 +172,11 @@ def outcome_summary(session) -> dict[str, Any]:
     }
     refs = baseline_costs(summary)
     if best is not None and refs:
-        summary["best_beats_both_baselines"] = all(best.cost < c for c in refs.values() if c is not None)
-        first = next((i + 1 for i, t in enumerate(done)
-                      if t.status == "completed" and all(t.cost < c for c in refs.values() if c)), None)
-        summary["first_lap_better_than_both"] = first
+        costs = [c for c in refs.values() if c is not None]  # a failed baseline is beaten by any lap
+        summary["best_beats_both_baselines"] = all(best.cost < c for c in costs)
+        summary["first_lap_better_than_both"] = next(
+            (i + 1 for i, t in enumerate(done)
+             if t.status == "completed" and all(t.cost < c for c in costs)), None)
     return summary
 
 
@@ -193,10 +194,8 @@ def report(session, s: DemoSettings, wall: float) -> dict[str, Any]:
     props = [t for t in trials if t.kind == "proposal"]
     done = [t for t in props if t.status in OUTCOMES]
     sim_costs = sim_cost(LF_SCENARIO)(np.array([t.theta for t in trials]))
-    outcome = outcome_summary(session)
     summary = {
-        **{k: outcome[k] for k in ("best", "baseline_manual", "baseline_sim", "laps", "failures",
-                                   "invalid_or_abandoned", "lost_laps")},
+        **outcome_summary(session),
         "failure_handling": session.config.failure_handling,
         "p_min": session.config.p_min if session.config.failure_handling == "aware" else None,
         # what the feasibility model predicted for each lap, against what the lap did
@@ -207,8 +206,6 @@ def report(session, s: DemoSettings, wall: float) -> dict[str, Any]:
         "car": CAR_SCENARIO,
         "lf_scenario": LF_SCENARIO,
         "session": str(s.session),
-        **{k: outcome[k] for k in ("best_beats_both_baselines", "first_lap_better_than_both")
-           if k in outcome},
     }
     plot_sim_vs_true(trials, sim_costs, s.out / "fig8_sim_vs_true.png")
     plot_cost_per_query(props, baseline_costs(summary), s.out / "fig9_cost_per_query.png")
