@@ -2,9 +2,9 @@
 # Issue 10's load test: the demo three times in a row with two busy processes loading both
 # cores; writes bench/results/demo_under_load.json (laps lost = invalid or abandoned, per run).
 # Usage: bench/demo_under_load.sh [OUT_DIR]   (about 10 min per run on a 2-core machine)
-# The same job on other seeds and without load (issue 12's demo goals on seeds the default
-# demo does not show):
-#   BUSY=0 SEEDS="0 1 2 3 4" RESULT=bench/results/demo_seeds.json bench/demo_under_load.sh
+# The same job on other seeds and without load (issue 12's demo goals are measured faster, with
+# the laps simulated in-process, by `hil-tune bench demo-goals`):
+#   BUSY=0 SEEDS="0 1 2 3 4" RESULT=/tmp/demo_seeds.json bench/demo_under_load.sh
 set -euo pipefail
 cd "$(dirname "$0")/.."
 out=${1:-/tmp/demo-under-load}

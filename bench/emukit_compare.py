@@ -248,7 +248,9 @@ def main() -> int:
                 f"on the same design (sfgp vs a GPy HF-only GP), median over designs {args.designs}",
         "designs": designs,
         "tuner_opts": opts,
-        "command": "PYTHONPATH=. /work/emukit-venv/bin/python bench/emukit_compare.py"
+        "command": ("PYTHONPATH=. .venv/bin/python bench/emukit_compare.py --tuner-only"
+                    if args.tuner_only else
+                    "PYTHONPATH=. /work/emukit-venv/bin/python bench/emukit_compare.py")
                    + (f" --designs {args.designs}" if args.designs != DEFAULT_DESIGNS else "")
                    + (f" --cases {args.cases}" if args.cases != ",".join(CASES) else "")
                    + (f" --sizes {args.sizes}" if args.sizes else ""),

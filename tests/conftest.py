@@ -79,3 +79,9 @@ def emukit_compare():
 def optimum_basins():
     """bench/optimum_basins.py: how near the LF sets come to the optima."""
     return _bench_script("optimum_basins")
+
+
+@pytest.fixture(scope="session")
+def few_hf_fits():
+    """bench/few_hf_fits.py: AR1 on a study's LF set with its first 2–3 laps."""
+    return _bench_script("few_hf_fits")

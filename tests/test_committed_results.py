@@ -105,3 +105,18 @@ def test_each_regret_summary_is_that_of_its_traces(name):
             assert all(len(t) == meta["n_hf"] for t in traces)
             assert all(np.all(np.diff(t) <= 0) for t in traces)  # best so far
             assert all(0 <= f <= meta["n_hf"] - meta["n_init"] for f in failures[study][m])
+
+
+def test_the_few_hf_fits_cover_the_models_prior_and_summarise_their_fits(few_hf_fits):
+    """few_hf_fits.json (ar1.py's docstring, README) holds the HF stage's δ-variance prior the
+    code has — change the prior and the figures are stale until the script is re-run — and
+    each summary is that of its fits, split by laps and by whether every lap failed."""
+    from tuner.models.ar1 import HF_DELTA_VARIANCE_PRIOR
+
+    result = json.loads((RESULTS / "few_hf_fits.json").read_text())["priors"]
+    a, b = HF_DELTA_VARIANCE_PRIOR
+    assert f"Gamma({a:g}, {b:g})" in result
+    for entry in result.values():
+        assert len(entry["fits"]) == len(few_hf_fits.STUDIES) * len(few_hf_fits.N_HF) * few_hf_fits.DRAWS
+        assert entry["summary"] == few_hf_fits.summary(entry["fits"])
+        assert sum(g["fits"] for g in entry["summary"].values()) == len(entry["fits"])

@@ -281,8 +281,11 @@ def _assert_keeps_the_lf_map(kind: str, n_lf: int, X_hf: np.ndarray, a: float, s
         assert model.rho > 0, model.rho
     assert rank >= 0.7, rank
     # not collapsed: the typical HF uncertainty away from the HF points stays a sizeable
-    # fraction of how much the (scaled) cost varies (the issue saw σ ≈ 1e-5 of it)
-    assert sd >= 0.1 * units * a * _LF_SPREAD, (sd, units * a * _LF_SPREAD)
+    # fraction of how much the cost varies (the issue saw σ ≈ 1e-5 of it): of the HF map's
+    # spread where it is the smaller, else of the LF map's, the only scale a single HF point
+    # gives (its level goes to δ's integrated mean; that HF = 5·LF is not yet in the data)
+    spread = units * min(a, 1.0) * _LF_SPREAD
+    assert sd >= 0.1 * spread, (sd, spread)
 
 
 @pytest.mark.parametrize(

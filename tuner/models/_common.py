@@ -32,8 +32,10 @@ from 1e-2 to 1e6; at 1e-3 NARGP's MC propagation of the floored LF variance move
 ~1 %, at 1e-4 the floor takes every model's std near the data, and below 1e-5 it is all there
 is. J is 0.1–1 by construction.
 
-The "auto" HF side of AR1 and NARGP shares ``HF_RHO_PRIOR`` and ``DELTA_VARIANCE_PRIOR`` and fits on
-the LF data's standardised scale (``FixedStandardize``): a few HF points cannot set a scale.
+The "auto" HF side of AR1 and NARGP shares ``HF_RHO_PRIOR`` and fits on the LF data's
+standardised scale (``FixedStandardize``): a few HF points cannot set a scale. NARGP and AR1's
+joint refinement take ``DELTA_VARIANCE_PRIOR``; AR1's recursive HF stage has a narrower one of
+its own (``tuner.models.ar1.HF_DELTA_VARIANCE_PRIOR``).
 """
 
 from __future__ import annotations
@@ -62,8 +64,10 @@ DEFAULT_MAXITER = 200
 # the fidelities are a priori alike (ρ near 1): ρ = 0 costs 2 nats, a sign flip 4.5 — a pair of
 # HF points that happen to cost the same can no longer switch the LF map off (N(1, 1) let them).
 HF_RHO_PRIOR = (1.0, 0.5)  # Normal(mean, std)
-# δ's variance, Gamma(3, 6): mode 1/3, zero density at 0 — three failed laps at the same cost pull
-# it down to ~0.1, not to 1e-5 (Gamma(2, 20) let them collapse the posterior: measured).
+# δ's variance for NARGP and AR1's joint refinement, Gamma(3, 6): mode 1/3, zero density at 0 —
+# three failed laps at the same cost pull it down to ~0.1, not to 1e-5 (Gamma(2, 20) let them
+# collapse the posterior: measured). AR1's HF stage trades some of that for early transfer: with
+# its Gamma(3, 54) three such laps take ρ to 0.02–0.07 (bench/few_hf_fits.py).
 DELTA_VARIANCE_PRIOR = (3.0, 6.0)
 SCREEN_MAXITER = 10  # iterations each restart gets before the best one is polished
 # L-BFGS-B relative-reduction tolerance. scipy's default (2.2e-9) spends half of the iterations

@@ -44,7 +44,9 @@ one; two ways of fitting the hyperparameters (``prior=``):
      0.86–1.17, this fit's 0.71–1.25;
    - the raw zero alone: Currin 1.00 / 0.96 / 0.98 / 1.02, Park 0.98 / 0.56 / 0.75 / 0.72,
      Borehole 0.87 / 0.81 / 1.14 / 1.08 (ρ 0.96–1.07 on Currin 10–19);
-   - as built: the same but Currin 5–9 1.01 (designs 20–29 were seen for three variants).
+   - as built: the same but Currin 5–9 1.01 (designs 20–29 were seen for three variants); since
+     step 2's δ prior is Gamma(3, 54), Currin 0.99 / 1.01 / 0.98 / 1.02, Park 0.96 / 0.68 /
+     0.76 / 0.86, Borehole 0.87 / 0.81 / 1.13 / 1.09.
    On 32 LF points in 6-D with 1–5 HF points (scaled LF maps, or all HF points at one cost) 6 of
    45 probe fits lost the LF map (rank < 0.7, ρ → 0 or σ collapsed), as before step 3 had two
    conventions: all six have 4–5 HF points at one cost, which the free constants explain better
@@ -61,14 +63,22 @@ Outputs are standardised with the LF data's mean and scale, for both fidelities 
   ρ → 0 and δ → 0 shrink the evidence's log-determinant (5 of 9 fits on the study1 LF set, ρ =
   0.0004, σ ≈ 1e-5). With β integrated out one HF point carries no information on ρ or δ, so the
   fit keeps their priors: ρ = 1 and the LF map's shape.
-- Priors (LF-standardised scale): ρ ~ N(1, 0.5²); δ's variance ~ Gamma(3, 6); δ's lengthscales the
-  dimension-scaled prior. On the study LF sets with 2–3 random nominal laps (often failures at the
-  same cost) this kept ρ ≥ 0.03 and σ ≥ 0.34 LF std in all 18 fits; with N(1, 1) and Gamma(2, 4)
-  2 of 18 flipped sign and 3 collapsed to σ ≈ 0.06. In step 2 the prior keeps δ's variance at
-  0.2–0.4 on Currin, where Emukit's ML finds 0.0008 and so reads its 5 HF points almost as LF
-  data (step 3's empirical prior takes it to ~0.002 there); a weaker Gamma(2, 20) in step 2 took
-  the RMSE ratio to Emukit there from 1.33 to 1.19 but study3's regret after 10 laps from 0.027
-  to 0.032 (study1 0.036 → 0.038, study2 0.033 → 0.034; 10 trials).
+- Priors (LF-standardised scale): ρ ~ N(1, 0.5²); δ's variance ~ Gamma(3, 54) in step 2
+  (``HF_DELTA_VARIANCE_PRIOR``, below), Gamma(3, 6) in step 3; δ's lengthscales the
+  dimension-scaled prior. On the study LF sets with 2–3 random nominal laps (often failures at
+  the same cost) the first prior set of this fit kept ρ ≥ 0.03 and σ ≥ 0.34 LF std in all 18
+  fits; with N(1, 1) and Gamma(2, 4) 2 of 18 flipped sign and 3 collapsed to σ ≈ 0.06. Gamma(3,
+  54) is the price of the early transfer (``bench/few_hf_fits.py``, 18 such fits, 14 with every
+  lap failed): no sign flip, no collapse, but where all 3 laps failed at the one cost ρ falls to
+  0.02–0.07 and the HF std to a median 0.11 LF std (Gamma(3, 6): ρ 0.50–0.71, 0.54), and with 2
+  such laps ρ 0.08–0.71 (0.62–0.86): equal costs where the LF map differs read as a flat HF
+  map, not as a wide δ. Where a lap completed ρ is 1.99–2.27 (1.36–1.88). The regret benchmark,
+  whose first two laps are random θ (most fail on nominal), did not lose by it (README, Fig. 6).
+  Before step 3 existed, Gamma(3, 6) in step 2 kept δ's variance at 0.2–0.4 on Currin, where
+  Emukit's ML finds 0.0008 and so reads its 5 HF points almost as LF data (step 3's empirical
+  prior takes it to ~0.002 there); a weaker Gamma(2, 20) in step 2 took the RMSE ratio to Emukit
+  there from 1.33 to 1.19 but study3's regret after 10 laps from 0.027 to 0.032 (study1 0.036 →
+  0.038, study2 0.033 → 0.034; 10 trials).
 
 ``"paper"`` — the paper's settings: all hyperparameters (both kernels, ρ, per-fidelity constant
 means and noises) trained jointly by the marginal likelihood, Gamma(3, 6) on the LF and δ
@@ -127,8 +137,14 @@ from tuner.models._common import (
 from tuner.models.sfgp import fit_sfgp_cached
 
 RHO_PRIOR = (1.0, 1.0)  # Normal(mean, std)
-# Recursive fit, HF stage (on the LF data's standardised scale): HF_RHO_PRIOR on ρ and
-# DELTA_VARIANCE_PRIOR on δ's variance (tuner.models._common, shared with NARGP).
+# Recursive fit, HF stage (on the LF data's standardised scale): HF_RHO_PRIOR on ρ (shared with
+# NARGP) and Gamma(3, 54) on δ's variance: mode 1/27, σ_δ ≈ 0.19 LF std a priori, the size of
+# the sim-to-car gaps measured (spread 0.17–0.27; README "A smaller δ for the car"). The shared
+# Gamma(3, 6) put σ_δ at 0.58: with 2 HF laps the first proposals went where δ alone was
+# uncertain, up to 1.0 (L∞) from the LF's best θ. The joint refinement (small LF sets) keeps
+# DELTA_VARIANCE_PRIOR, under which its choice of mean convention was measured: with
+# Gamma(3, 54) there the free constants won on Currin's design 11 at ρ = 1.59 (Emukit 0.97–1.02).
+HF_DELTA_VARIANCE_PRIOR = (3.0, 54.0)
 DELTA_LOC_SHIFT = 0.0  # δ's lengthscale prior: the dimension-scaled one, shifted by this (log)
 HF_RANDOM_STARTS = 2
 JITTER = 1e-8
@@ -511,7 +527,7 @@ def empirical_delta_variance_prior(y: Tensor, mu: Tensor) -> tuple[float, float]
     mean squared departure from the LF posterior mean (ρ = 1; LF-standardised units), floored
     at ``DELTA_VARIANCE_FLOOR``: the data bound how big δ is, and the wide shape lets it grow
     ~3× past that. Below ``EMPIRICAL_DELTA_MIN_HF`` points there is no such bound: the
-    recursive fit's Gamma(3, 6)."""
+    refinement's Gamma(3, 6)."""
     if y.shape[0] < EMPIRICAL_DELTA_MIN_HF:
         return DELTA_VARIANCE_PRIOR
     mode = max(float((y - mu).pow(2).mean()), DELTA_VARIANCE_FLOOR)
@@ -544,8 +560,8 @@ def _fit_hf_stage(
     between the two means) and "params" (the optimum, packed)."""
     n = y.shape[0]
     ls_prior = LogNormalPrior(dim_scaled_loc(d) + DELTA_LOC_SHIFT, DIM_SCALED_SCALE)
-    var_prior = GammaPrior(*DELTA_VARIANCE_PRIOR)
-    (rho_m, rho_s), (va, vb) = HF_RHO_PRIOR, DELTA_VARIANCE_PRIOR
+    var_prior = GammaPrior(*HF_DELTA_VARIANCE_PRIOR)
+    (rho_m, rho_s), (va, vb) = HF_RHO_PRIOR, HF_DELTA_VARIANCE_PRIOR
     ls_loc, ls_scale = float(ls_prior.loc), float(ls_prior.scale)
     lo, hi = noise_bounds
     r2 = _sq_dists(Xh)  # [d, n, n]
