@@ -243,14 +243,14 @@ def main() -> int:
         rows[name] = {"n_lf": n_lf, "n_hf": n_hf, "median_ratio": med, "designs": per_design}
     if args.emukit_only:
         return 0
+    python = ".venv/bin/python" if args.tuner_only else "/work/emukit-venv/bin/python"  # Emukit's own venv
     result = {
         "what": "RMSE of the HF posterior mean on 1000 uniform test points; ratio tuner / Emukit "
                 f"on the same design (sfgp vs a GPy HF-only GP), median over designs {args.designs}",
         "designs": designs,
         "tuner_opts": opts,
-        "command": ("PYTHONPATH=. .venv/bin/python bench/emukit_compare.py --tuner-only"
-                    if args.tuner_only else
-                    "PYTHONPATH=. /work/emukit-venv/bin/python bench/emukit_compare.py")
+        "command": f"PYTHONPATH=. {python} bench/emukit_compare.py"
+                   + (" --tuner-only" if args.tuner_only else "")
                    + (f" --designs {args.designs}" if args.designs != DEFAULT_DESIGNS else "")
                    + (f" --cases {args.cases}" if args.cases != ",".join(CASES) else "")
                    + (f" --sizes {args.sizes}" if args.sizes else ""),

@@ -25,6 +25,11 @@ N_HF = (2, 3)
 DRAWS = 3
 
 
+def prior_key(prior: tuple[float, float]) -> str:
+    """How a prior is named in the result: ``Gamma(3, 54)``."""
+    return f"Gamma({prior[0]:g}, {prior[1]:g})"
+
+
 def fits(prior: tuple[float, float]) -> list[dict]:
     """The 18 fits with step 2's δ-variance prior set to ``prior``."""
     import torch
@@ -94,8 +99,8 @@ def main() -> int:
     for prior in priors:
         rows = fits(prior)
         s = summary(rows)
-        result["priors"][f"Gamma({prior[0]:g}, {prior[1]:g})"] = {"summary": s, "fits": rows}
-        print(f"Gamma({prior[0]:g}, {prior[1]:g}): "
+        result["priors"][prior_key(prior)] = {"summary": s, "fits": rows}
+        print(f"{prior_key(prior)}: "
               + "; ".join(f"{k} ({v['fits']}): ρ {v['rho_min']:.2f}–{v['rho_max']:.2f}, "
                           f"median std {v['std_median']:.2f} LF std" for k, v in s.items()),
               flush=True)

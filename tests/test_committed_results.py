@@ -114,8 +114,7 @@ def test_the_few_hf_fits_cover_the_models_prior_and_summarise_their_fits(few_hf_
     from tuner.models.ar1 import HF_DELTA_VARIANCE_PRIOR
 
     result = json.loads((RESULTS / "few_hf_fits.json").read_text())["priors"]
-    a, b = HF_DELTA_VARIANCE_PRIOR
-    assert f"Gamma({a:g}, {b:g})" in result
+    assert few_hf_fits.prior_key(HF_DELTA_VARIANCE_PRIOR) in result
     for entry in result.values():
         assert len(entry["fits"]) == len(few_hf_fits.STUDIES) * len(few_hf_fits.N_HF) * few_hf_fits.DRAWS
         assert entry["summary"] == few_hf_fits.summary(entry["fits"])

@@ -107,7 +107,7 @@ from gpytorch.likelihoods import _GaussianLikelihoodBase
 from gpytorch.likelihoods.noise_models import Noise
 from gpytorch.means import Mean
 from gpytorch.mlls import ExactMarginalLogLikelihood
-from gpytorch.priors import GammaPrior, LogNormalPrior, NormalPrior, Prior
+from gpytorch.priors import GammaPrior, NormalPrior, Prior
 from linear_operator.operators import DiagLinearOperator
 from torch import Tensor
 
@@ -115,7 +115,6 @@ from tuner.models._common import (
     DEFAULT_MAXITER,
     DEFAULT_PRIOR,
     DELTA_VARIANCE_PRIOR,
-    DIM_SCALED_SCALE,
     DTYPE,
     FTOL,
     HF_RHO_PRIOR,
@@ -125,7 +124,6 @@ from tuner.models._common import (
     FixedStandardize,
     as_two_fidelities,
     check_prior,
-    dim_scaled_loc,
     fit_with_restarts,
     gamma_mode,
     lengthscale_prior_for,
@@ -145,7 +143,6 @@ RHO_PRIOR = (1.0, 1.0)  # Normal(mean, std)
 # DELTA_VARIANCE_PRIOR, under which its choice of mean convention was measured: with
 # Gamma(3, 54) there the free constants won on Currin's design 11 at ρ = 1.59 (Emukit 0.97–1.02).
 HF_DELTA_VARIANCE_PRIOR = (3.0, 54.0)
-DELTA_LOC_SHIFT = 0.0  # δ's lengthscale prior: the dimension-scaled one, shifted by this (log)
 HF_RANDOM_STARTS = 2
 JITTER = 1e-8
 # Below this many LF points per input the LF GP alone is poorly determined (the 10·d rule for
@@ -559,7 +556,7 @@ def _fit_hf_stage(
     (β, zeros without the trend), "profile" (−log likelihood at β̂ plus the priors, for choosing
     between the two means) and "params" (the optimum, packed)."""
     n = y.shape[0]
-    ls_prior = LogNormalPrior(dim_scaled_loc(d) + DELTA_LOC_SHIFT, DIM_SCALED_SCALE)
+    ls_prior = lengthscale_prior_for("auto", d)
     var_prior = GammaPrior(*HF_DELTA_VARIANCE_PRIOR)
     (rho_m, rho_s), (va, vb) = HF_RHO_PRIOR, HF_DELTA_VARIANCE_PRIOR
     ls_loc, ls_scale = float(ls_prior.loc), float(ls_prior.scale)
