@@ -20,6 +20,9 @@ Protocol (``docs/protocol.md``; summary):
   10 ms / ``time_scale`` (0: as fast as possible).
 - Tool heartbeat supervision: once an HB_TOOL has been seen (or from ARM on, if none has), a gap
   longer than ``heartbeat_timeout`` aborts a lap that is ARMED or RUNNING (HEARTBEAT_LOST),
+  counted on the ECU's own running time: while its loop is not scheduled (a stall of its
+  process, which for the embedded car is the tool's process too) the car stands still and so
+  does the heartbeat's deadline, as a real ECU, which never stalls with the tool, would see it;
   applies the built-in safe set (id 0, mode FALLBACK) and raises ECU_FAULT
   HEARTBEAT_LOST_FALLBACK (repeated every second; cleared with fault_active=0 on the next HB_TOOL,
   mode back to NORMAL). The safe set stays applied until the tool writes a new set. On entering
@@ -81,6 +84,8 @@ FAULT_REPEAT_S = 1.0  # ECU_FAULT is repeated every second while active (DBC com
 SEND_TIMEOUT_S = 0.1  # a full transmit queue must not stall the ECU for longer
 MAX_WAIT_S = 0.05  # longest sleep in the loop: bounds the reaction time of stop()
 MAX_FRAMES_PER_TURN = 64  # a flooding tool cannot starve the lap
+#: a loop turn this much later than it planned to end means the ECU itself was not scheduled
+STALL_S = 0.02
 
 _PARAM_FRAMES = ("PARAM_SET_A", "PARAM_SET_B", "PARAM_SET_C")
 _ACTIVE_STATES = (LapState.ARMED, LapState.RUNNING)
@@ -103,6 +108,7 @@ class EcuStats:
     receive_errors: int = 0
     frames_ignored: int = 0  # not addressed to the ECU (other nodes, error frames)
     late_samples: int = 0  # paced samples sent more than one period late
+    stalled_s: float = 0.0  # loop not scheduled while the heartbeat was supervised (not counted)
     laps_started: int = 0
     last_lap_samples: int = 0  # samples streamed in the last lap (incl. a failing sample)
     last_lap_wall_s: float = 0.0  # wall time from START to the end of the last lap
@@ -214,7 +220,8 @@ class SimEcu:
         self._lap_sent = 0
         self._held: list[tuple[int, can.Message]] = []  # reordered frames (sample, frame)
         self._muted = False
-        self._last_hb: float | None = None
+        self._hb_deadline: float | None = None  # when a missing HB_TOOL ends the lap
+        self._turn_end = 0.0
         self._next_status = 0.0
         self._next_heartbeat = 0.0
         self._next_fault = 0.0
@@ -261,7 +268,7 @@ class SimEcu:
     def run_forever(self) -> None:
         """The ECU loop until :meth:`stop`. Never raises for anything on the bus."""
         now = time.monotonic()
-        self._next_status = self._next_heartbeat = now
+        self._next_status = self._next_heartbeat = self._turn_end = now
         self.ready.set()
         try:
             while not self._stop.is_set():
@@ -275,13 +282,20 @@ class SimEcu:
         The heartbeat is supervised only after the receive queue is drained: if this thread was
         not scheduled for a while (a loaded host), the tool's heartbeats are waiting in the queue
         and must count before a missing heartbeat is declared (and a set's last frames before its
-        window is declared closed)."""
+        window is declared closed). Time by which the turn ended later than planned beyond
+        :data:`STALL_S` is time this thread was not running: it moves the heartbeat's deadline
+        on (in the embedded car the tool's heartbeat thread stalled with it)."""
         self._periodic(now)
         wait = self._step_lap_if_due(now)
         self._receive(wait)
-        now = time.monotonic()
-        self._supervise_heartbeat(now)
-        self._expire_set(now)
+        end = time.monotonic()
+        stalled = end - self._turn_end - wait
+        self._turn_end = end
+        if stalled > STALL_S and self._hb_deadline is not None:
+            self._hb_deadline += stalled
+            self.stats.stalled_s += stalled
+        self._supervise_heartbeat(end)
+        self._expire_set(end)
 
     def _shut_down(self) -> None:
         if self.state in _ACTIVE_STATES:
@@ -351,9 +365,9 @@ class SimEcu:
     # -- heartbeat supervision ---------------------------------------------------------------
 
     def _supervise_heartbeat(self, now: float) -> None:
-        if self._last_hb is None or self.mode == EcuMode.FALLBACK:
+        if self._hb_deadline is None or self.mode == EcuMode.FALLBACK:
             return
-        if now - self._last_hb > self.heartbeat_timeout:
+        if now > self._hb_deadline:
             self._enter_fallback(now)
 
     def _enter_fallback(self, now: float) -> None:
@@ -370,7 +384,7 @@ class SimEcu:
         self._send_heartbeat()
 
     def _on_tool_heartbeat(self, now: float) -> None:
-        self._last_hb = now
+        self._hb_deadline = now + self.heartbeat_timeout
         if self.mode == EcuMode.FALLBACK:
             log.info("sim-ecu: tool heartbeat back")
             self.mode = EcuMode.NORMAL
@@ -505,8 +519,8 @@ class SimEcu:
             self._set_state(LapState.IDLE, LapReason.NO_CONFIRMED_SET)
         else:
             self._lap_set_id = set_id
-            if self._last_hb is None:
-                self._last_hb = now  # supervise the heartbeat from here on even if none came yet
+            if self._hb_deadline is None:  # supervise the heartbeat from here on even if none came
+                self._hb_deadline = now + self.heartbeat_timeout
             self._set_state(LapState.ARMED, LapReason.NONE)
 
     def _start(self, now: float) -> None:
@@ -558,8 +572,8 @@ class SimEcu:
         wait = min(self._next_heartbeat, self._next_status) - now
         if self.fault_active:
             wait = min(wait, self._next_fault - now)
-        if self._last_hb is not None and self.mode == EcuMode.NORMAL:
-            wait = min(wait, self._last_hb + self.heartbeat_timeout - now)
+        if self._hb_deadline is not None and self.mode == EcuMode.NORMAL:
+            wait = min(wait, self._hb_deadline - now)
         set_deadline = self._assembler.deadline
         if set_deadline is not None:
             wait = min(wait, set_deadline - now)
