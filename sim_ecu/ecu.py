@@ -21,8 +21,8 @@ Protocol (``docs/protocol.md``; summary):
 - Tool heartbeat supervision: once an HB_TOOL has been seen (or from ARM on, if none has), a gap
   longer than ``heartbeat_timeout`` aborts a lap that is ARMED or RUNNING (HEARTBEAT_LOST),
   counted on the ECU's own running time: while its loop is not scheduled (a stall of its
-  process, which for the embedded car is the tool's process too) the car stands still and so
-  does the heartbeat's deadline, as a real ECU, which never stalls with the tool, would see it;
+  process, for the embedded car also the tool's) the lap stands still, and the deadline moves
+  on by the stall;
   applies the built-in safe set (id 0, mode FALLBACK) and raises ECU_FAULT
   HEARTBEAT_LOST_FALLBACK (repeated every second; cleared with fault_active=0 on the next HB_TOOL,
   mode back to NORMAL). The safe set stays applied until the tool writes a new set. On entering
