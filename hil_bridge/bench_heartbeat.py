@@ -47,32 +47,30 @@ from hil_bridge.heartbeat import HB_TOOL_ID, heartbeat_frames
 PERIOD_S = 0.1
 
 
-def gil_holding_list(hold_s: float) -> list[float]:
-    """A list whose ``sorted()`` takes about ``hold_s`` on this machine: one C call that holds the
-    GIL throughout, as a cyclic GC pass of a big heap does (nothing else in the process runs)."""
-    n = 20_000
-    while True:
-        data = [random.random() for _ in range(n)]
-        t0 = time.perf_counter()
-        sorted(data)
-        took = time.perf_counter() - t0
-        if took >= hold_s / 4 or n > 50_000_000:
-            return [random.random() for _ in range(int(n * hold_s / max(took, 1e-6)))]
-        n *= 4
-
-
 class GilHog:
     """Threads that keep the GIL busy: a pure-Python spinner and long single C calls."""
 
     def __init__(self, hold_s: float) -> None:
         self._stop = threading.Event()
         self.hold_s = hold_s
-        self.data = gil_holding_list(hold_s)
+        self.data = self._calibrate(hold_s)
         self.hold_measured_s: list[float] = []
         self._threads = [
             threading.Thread(target=self._spin, daemon=True),
             threading.Thread(target=self._hold, daemon=True),
         ]
+
+    @staticmethod
+    def _calibrate(hold_s: float) -> list[float]:
+        n = 20_000
+        while True:
+            data = [random.random() for _ in range(n)]
+            t0 = time.perf_counter()
+            sorted(data)
+            took = time.perf_counter() - t0
+            if took >= hold_s / 4 or n > 50_000_000:
+                return [random.random() for _ in range(int(n * hold_s / max(took, 1e-6)))]
+            n *= 4
 
     def _spin(self) -> None:
         x = 0

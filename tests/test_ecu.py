@@ -7,6 +7,7 @@ telemetry, heartbeat fallback, injected faults).
 
 from __future__ import annotations
 
+import ctypes
 import signal
 import subprocess
 import sys
@@ -37,7 +38,6 @@ from dbc import (
 from dbc.lap_contract import FAIL_E_PSI, FAIL_E_Y
 from dbc.param_set import ASSEMBLY_TIMEOUT_S
 from dbc.theta import SAFE_THETA_NORMALISED, THETA_NAMES, THETA_TABLE, to_normalised, to_physical
-from hil_bridge.bench_heartbeat import gil_holding_list
 from sim_ecu.ecu import SAFE_THETA, SimEcu
 from sim_ecu.faults import FaultInjection, SampleSelection
 from sim_ecu.lap import LapSetup, simulate_laps, simulate_scenario
@@ -414,11 +414,16 @@ def test_abort_mid_lap_stops_telemetry_at_once_and_echoes_the_reason(rig):
     assert ecu.stats.last_lap_samples < 400  # of ~3600
 
 
-def _stall_the_process(hog: list[float]) -> float:
-    """Hold the GIL in one C call: every thread of this process (the tool's heartbeat, the ECU)
-    stops, as in a stall of the embedded car's process; how long it held."""
+STALL_S = 0.4  # each stall: twice the ECU's heartbeat timeout
+
+
+def _stall_the_process(seconds: float = STALL_S) -> float:
+    """Every Python thread of this process (the tool's heartbeat, the ECU) stops for ``seconds``,
+    as in a stall of the embedded car's process: libc's usleep called through ``ctypes.PyDLL``,
+    which keeps the GIL for the call (a wall-clock hold, whatever the machine's speed or load).
+    Returns how long it held."""
     t0 = time.perf_counter()
-    sorted(hog)
+    ctypes.PyDLL(None).usleep(int(seconds * 1e6))
     return time.perf_counter() - t0
 
 
@@ -435,14 +440,12 @@ def _lap_under_the_real_timeout(rig) -> tuple[SimEcu, Tool, int]:
 def test_a_stall_of_the_whole_process_is_not_taken_for_the_tools_silence(rig):
     # the embedded car shares its process with the tool: a stall stops the tool's heartbeat and
     # the car alike, and the lap (standing still meanwhile) must go on, not end HEARTBEAT_LOST
-    hog = gil_holding_list(0.5)
     ecu, tool, start = _lap_under_the_real_timeout(rig)
     holds = []
     for _ in range(4):
-        holds.append(_stall_the_process(hog))
+        holds.append(_stall_the_process())
         time.sleep(0.3)
     _, status = tool.wait_for("LAP_STATUS", lambda s: s["state"] != LapState.RUNNING, start, 30.0)
-    assert min(holds) > 0.25, holds  # each stall was longer than the 0.2 s timeout
     assert (status["state"], status["reason"]) == (LapState.COMPLETED, LapReason.NONE)
     assert ecu.stats.stalled_s > 0.5 * sum(holds)
 
@@ -450,14 +453,13 @@ def test_a_stall_of_the_whole_process_is_not_taken_for_the_tools_silence(rig):
 def test_a_silent_tool_is_still_caught_right_after_a_stall(rig):
     # the stall moves the deadline on by the stall alone: a tool that stopped its heartbeat just
     # before it is caught within the timeout after the process runs again
-    hog = gil_holding_list(0.5)
     _, tool, _ = _lap_under_the_real_timeout(rig)
     tool.heartbeat_on.clear()
     since = tool.mark()
-    held = _stall_the_process(hog)
+    _stall_the_process()
     released = time.monotonic()
     i_abort, status = tool.wait_state(LapState.ABORTED, since)
-    assert held > 0.25 and status["reason"] == LapReason.HEARTBEAT_LOST
+    assert status["reason"] == LapReason.HEARTBEAT_LOST
     assert tool.received[i_abort][0] - released < 0.2 + 0.15
 
 
