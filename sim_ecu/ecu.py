@@ -291,7 +291,7 @@ class SimEcu:
         end = time.monotonic()
         stalled = end - self._turn_end - wait
         self._turn_end = end
-        if stalled > STALL_S and self._hb_deadline is not None:
+        if stalled > STALL_S and self._hb_supervised:
             self._hb_deadline += stalled
             self.stats.stalled_s += stalled
         self._supervise_heartbeat(end)
@@ -364,10 +364,13 @@ class SimEcu:
 
     # -- heartbeat supervision ---------------------------------------------------------------
 
+    @property
+    def _hb_supervised(self) -> bool:
+        """A deadline is running: a heartbeat (or an ARM) came, and the ECU is not in fallback."""
+        return self._hb_deadline is not None and self.mode == EcuMode.NORMAL
+
     def _supervise_heartbeat(self, now: float) -> None:
-        if self._hb_deadline is None or self.mode == EcuMode.FALLBACK:
-            return
-        if now > self._hb_deadline:
+        if self._hb_supervised and now > self._hb_deadline:
             self._enter_fallback(now)
 
     def _enter_fallback(self, now: float) -> None:
@@ -572,7 +575,7 @@ class SimEcu:
         wait = min(self._next_heartbeat, self._next_status) - now
         if self.fault_active:
             wait = min(wait, self._next_fault - now)
-        if self._hb_deadline is not None and self.mode == EcuMode.NORMAL:
+        if self._hb_supervised:
             wait = min(wait, self._hb_deadline - now)
         set_deadline = self._assembler.deadline
         if set_deadline is not None:

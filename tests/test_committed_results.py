@@ -87,8 +87,11 @@ def test_the_basin_figures_are_of_the_committed_lf_sets_and_optima(optimum_basin
             optimum_basins.lf_set_reach(path, OPTIMA)), path.name
 
 
-@pytest.mark.parametrize("name", ["regret", "regret_seed1", "regret_seed2", "regret_d", "regret_d_seed1",
-                                  "regret_d_seed2"])
+#: every committed regret result (the benchmark writes its summary beside each one)
+REGRET_RESULTS = sorted(p.name.removesuffix("_summary.json") for p in RESULTS.glob("regret*_summary.json"))
+
+
+@pytest.mark.parametrize("name", REGRET_RESULTS)
 def test_each_regret_summary_is_that_of_its_traces(name):
     # --update merges re-run methods into a committed result: its medians, failure totals and
     # J* must still be those of the traces beside them, with every method at one protocol.

@@ -414,10 +414,10 @@ def test_abort_mid_lap_stops_telemetry_at_once_and_echoes_the_reason(rig):
     assert ecu.stats.last_lap_samples < 400  # of ~3600
 
 
-STALL_S = 0.4  # each stall: twice the ECU's heartbeat timeout
+STALL_HOLD_S = 0.4  # each stall of the test process: twice the ECU's heartbeat timeout
 
 
-def _stall_the_process(seconds: float = STALL_S) -> float:
+def _stall_the_process(seconds: float = STALL_HOLD_S) -> float:
     """Every Python thread of this process (the tool's heartbeat, the ECU) stops for ``seconds``,
     as in a stall of the embedded car's process: libc's usleep called through ``ctypes.PyDLL``,
     which keeps the GIL for the call (a wall-clock hold, whatever the machine's speed or load).
