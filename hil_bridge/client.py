@@ -113,6 +113,10 @@ DRAIN_BUDGET_S = 0.02
 _SUPERVISE_PERIOD_S = 0.05
 #: The heartbeat stops when the event loop has not ticked (renewed its lease) for this long.
 LOOP_STALE_S = 1.0
+#: Before a write or an ARM while the ECU reports FALLBACK, how long to wait for the restored
+#: heartbeat to bring it back to NORMAL (the next beat comes within one period, and the ECU
+#: answers it with HB_ECU at once).
+HEARTBEAT_RESTORE_S = 1.0
 #: How the tool heartbeat is sent: "auto" (kernel BCM on SocketCAN, else a thread), or forced.
 HEARTBEAT_KINDS = ("auto", "kernel", "thread")
 
@@ -440,18 +444,29 @@ class EcuClient:
         if self.log is not None:
             self.log.log_event(kind, data)
 
+    def _tick(self) -> None:
+        """Loop: stamp the loop alive and renew the heartbeat's lease (the heartbeat beats while
+        the stamp is younger than ``loop_stale_s``). A stamp older than that means the loop was
+        stuck and the heartbeat withheld: noted in the log, so a fallback it caused is explained."""
+        now = time.monotonic()
+        stuck = now - self._loop_tick
+        self._loop_tick = now
+        if stuck > self.loop_stale_s:
+            self._last_error = f"event loop stuck for {stuck:.2f} s: heartbeat withheld"
+            self._event(EventKind.NOTE, {"loop_stuck_s": stuck})
+        if self._heartbeat is not None and not self._closed:
+            try:
+                self._heartbeat.renew(now)
+            except OSError as exc:  # e.g. the interface went down: try again next tick
+                self._tx_errors += 1
+                self._last_error = f"heartbeat renewal: {exc}"
+
     async def _supervise(self) -> None:
         """Tick the loop-alive stamp and renew the heartbeat's lease; replace a Notifier whose
         reader thread died (python-can gives no callback for that)."""
         while True:
             await asyncio.sleep(_SUPERVISE_PERIOD_S)
-            self._loop_tick = now = time.monotonic()
-            if self._heartbeat is not None and not self._closed:
-                try:
-                    self._heartbeat.renew(now)
-                except OSError as exc:  # e.g. the interface went down: try again next tick
-                    self._tx_errors += 1
-                    self._last_error = f"heartbeat renewal: {exc}"
+            self._tick()
             notifier = self._notifier
             if notifier is None or self._closed or _reader_alive(notifier):
                 continue
@@ -486,6 +501,27 @@ class EcuClient:
         if inbox and not self._drain_scheduled:
             self._drain_scheduled = True
             asyncio.get_running_loop().call_soon(self._drain)
+
+    async def _heartbeat_restored(self, before: str) -> None:
+        """Loop: if the ECU reports FALLBACK, wait up to ``HEARTBEAT_RESTORE_S`` for NORMAL.
+
+        The loop stuck for more than ``loop_stale_s`` while no lap ran (between laps: a disk
+        that is slow to sync, a loaded host) withholds the heartbeat and the ECU falls back. The
+        loop runs again now, so the heartbeat does; without this wait the write and the ARM that
+        follow at once reach the ECU before the next beat does, and the ARM is refused
+        (HEARTBEAT_LOST): a lap lost to a stall that happened while no lap ran. If the ECU stays
+        in FALLBACK, the write or ARM goes ahead and the ECU's answer says why it failed."""
+        self._catch_up()
+        if self._ecu_mode != EcuMode.FALLBACK:
+            return
+        self._tick()  # the heartbeat may beat now, not only after the supervisor's next tick
+        t0 = time.monotonic()
+        while self._ecu_mode == EcuMode.FALLBACK and time.monotonic() - t0 < HEARTBEAT_RESTORE_S:
+            await asyncio.sleep(_WATCH_PERIOD_S)
+            self._catch_up()
+        self._event(EventKind.NOTE, {
+            "ecu_fallback_before": before, "waited_s": time.monotonic() - t0,
+            "restored": self._ecu_mode != EcuMode.FALLBACK})
 
     def _catch_up(self) -> None:
         """Loop: handle every frame that had arrived by now, before a deadline is judged.
@@ -623,6 +659,7 @@ class EcuClient:
         self.envelope.check(physical)
         applied = quantise(physical.tolist())
         self._confirmed = None
+        await self._heartbeat_restored("write")
         t0 = time.monotonic()
         if self.writer is not None:
             self._confirmed = await self._write_with_writer(applied, t0)
@@ -801,6 +838,7 @@ class EcuClient:
         return result
 
     async def _drive(self, lap: _LapRun, timeout: float | None) -> _End:
+        await self._heartbeat_restored("arm")
         self._event(EventKind.LAP_ARM, {"set_id": lap.set_id})
         t0 = time.monotonic()
         self._send_command(LapCommand.ARM, lap.set_id)

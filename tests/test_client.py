@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from dbc import AbortReason, Codec, LapCommand, LapReason, LapState, NackReason, quantise
+from dbc.database import message
 from dbc.envelope import Envelope, EnvelopeError
 from dbc.lap_contract import FAIL_E_PSI, FAIL_E_Y, limit_crossed
 from dbc.param_set import ASSEMBLY_TIMEOUT_S
@@ -382,6 +383,27 @@ async def test_a_stuck_event_loop_stops_the_heartbeat_and_the_ecu_falls_back():
         assert car.ecu.active_set_id == 0  # the ECU applied its safe set
         result = await client.run_lap()  # the confirmed set is gone on the ECU: it refuses
     assert result.status == "error" and "NO_CONFIRMED_SET" in result.reason
+
+
+async def test_a_heartbeat_lapsed_between_laps_costs_no_lap(tmp_path):
+    """The loop stuck past the lease while no lap runs (between two laps): the
+    ECU falls back, and the write and ARM that follow at once must wait for the heartbeat to
+    bring it back to NORMAL, not be refused HEARTBEAT_LOST."""
+    path = tmp_path / "lap.mcap"
+    with McapLogWriter(path) as log:
+        async with connected(heartbeat_timeout=0.2, sniff=True, log=log) as (client, _, sniff):
+            time.sleep(1.4)  # noqa: ASYNC251 - the application blocks its own loop on purpose
+            await client.write_params(GOOD)
+            result = await client.run_lap()
+            skipped = client.health.heartbeats_skipped
+    fault = message("ECU_FAULT")
+    fallbacks = [s for s in (fault.decode(m.data) for _, m in sniff.ids(fault.frame_id))
+                 if s["fault_code"] == "HEARTBEAT_LOST_FALLBACK" and s["fault_active"] == 1]
+    assert skipped >= 1 and fallbacks  # the heartbeat lapsed and the ECU fell back
+    assert result.status == "completed", result.reason
+    notes = [e.data for e in McapLogReader(path).events() if e.kind is EventKind.NOTE]
+    assert any(n.get("loop_stuck_s", 0) > 1.0 for n in notes)  # the log says why
+    assert any(n.get("restored") for n in notes)
 
 
 @pytest.mark.parametrize("theta, limit, bridge_e_psi", [(DRIFTING, "e_y", 100.0),
