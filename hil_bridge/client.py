@@ -435,10 +435,14 @@ class EcuClient:
             raise
         self._tx += 1
         self._tx_rate.tick(time.monotonic())
-        if self.log is not None:
+        log = self.log  # once: the loop may swap it (a lap's log closes) while a thread sends
+        if log is not None:
             sent = copy.copy(frame)
             sent.is_rx = False
-            self.log.log_frame(sent)
+            try:
+                log.log_frame(sent)
+            except ValueError:  # that log closed after the swap: the frame is on the bus only
+                pass
 
     def _event(self, kind: EventKind, data: dict[str, Any]) -> None:
         if self.log is not None:

@@ -12,10 +12,11 @@ Three JSON channels, each with a JSON schema (schema encoding ``jsonschema``, me
   operator actions, notes; ``kind`` is one of :class:`EventKind`.
 
 Durability: chunks are small and the writer flushes (finishes the chunk and flushes the file) at
-least every ``flush_interval_s`` (0.5 s) from a background thread, and at once with fsync on
-every lap end or abort. A killed process therefore loses at most the last half second, and the
-file up to the last flush is readable by the non-seeking reader; :class:`McapLogReader` salvages
-such a file and reports how much it got (:class:`SalvageReport`).
+least every ``flush_interval_s`` (0.5 s) from a background thread, and with fsync as soon as a
+lap end or abort is logged: that thread is woken for it, so the caller (the event loop that
+drives the lap) never waits for the disk. A killed process therefore loses at most the last half
+second, and the file up to the last flush is readable by the non-seeking reader;
+:class:`McapLogReader` salvages such a file and reports how much it got (:class:`SalvageReport`).
 
 Import-light: mcap and python-can only (no torch, no sim_ecu, no tuner).
 """
@@ -70,7 +71,7 @@ class EventKind(str, enum.Enum):
     NOTE = "note"
 
 
-#: Events after which the log is flushed and fsynced at once (a lap's data is then on disk).
+#: Events after which the writer thread flushes and fsyncs at once (the lap is then on disk).
 DURABLE_EVENTS = frozenset({EventKind.LAP_END, EventKind.LAP_ABORT, EventKind.SESSION_END})
 
 _NUMBER = {"type": "number"}
@@ -196,10 +197,11 @@ class McapLogWriter:
     """Writes one session log. Thread-safe (a Notifier thread may log frames while the
     application logs events). Use as a context manager or call :meth:`close`.
 
-    Logging only queues the record: serialising and compressing happen on the writer's own
-    thread (every ``WRITE_INTERVAL_S``, and at every flush), so the bus threads and the event
-    loop that log frames never wait for the file — at 300 frames/s in a slow VM that wait was
-    long enough to delay heartbeats."""
+    Logging only queues the record: serialising, compressing and syncing happen on the writer's
+    own thread (every ``WRITE_INTERVAL_S``, at every flush, and at once for a durable event), so
+    the bus threads and the event loop that log never wait for the file — at 300 frames/s in a
+    slow VM that wait was long enough to delay heartbeats, and a lap end's sync long enough to
+    withhold them. :meth:`close` waits for all of it (call it off the loop)."""
 
     def __init__(
         self,
@@ -230,7 +232,9 @@ class McapLogWriter:
         self._closed = False
         self.frames_written = 0
         self._sequence = 0
-        self._stop = threading.Event()
+        self._wake = threading.Event()  # set to make the writer thread act now
+        self._stopping = False
+        self._sync_requested = False  # a durable event is queued: flush and fsync it now
         self._flusher = threading.Thread(
             target=self._flush_periodically,
             args=(flush_interval_s,),
@@ -259,12 +263,14 @@ class McapLogWriter:
         data: Mapping[str, Any] | None = None,
         timestamp: float | None = None,
     ) -> None:
-        """Append a session event; lap end/abort and session end are flushed and fsynced."""
+        """Append a session event; after a lap end/abort or session end the writer thread
+        flushes and fsyncs at once (the caller does not wait for it)."""
         kind = EventKind(kind)
         ts = time.time() if timestamp is None else float(timestamp)
         self._add(EVENT_SCHEMA, ts, {"timestamp": ts, "kind": kind.value, "data": dict(data or {})})
         if kind in DURABLE_EVENTS:
-            self.flush(fsync=True)
+            self._sync_requested = True
+            self._wake.set()
 
     def _add(self, schema: str, timestamp: float, record: Mapping[str, Any]) -> None:
         if self._closed:
@@ -300,8 +306,16 @@ class McapLogWriter:
 
     def _flush_periodically(self, interval: float) -> None:
         last_flush = time.monotonic()
-        while not self._stop.wait(min(WRITE_INTERVAL_S, interval)):
-            if time.monotonic() - last_flush >= interval:
+        while True:
+            self._wake.wait(min(WRITE_INTERVAL_S, interval))
+            self._wake.clear()
+            if self._stopping:
+                return  # close() writes the rest and syncs
+            if self._sync_requested:
+                self._sync_requested = False
+                self.flush(fsync=True)
+                last_flush = time.monotonic()
+            elif time.monotonic() - last_flush >= interval:
                 self.flush()
                 last_flush = time.monotonic()
             else:
@@ -311,7 +325,8 @@ class McapLogWriter:
 
     def close(self) -> None:
         """Write the summary and footer and close the file (idempotent)."""
-        self._stop.set()
+        self._stopping = True
+        self._wake.set()
         if self._flusher.is_alive() and threading.current_thread() is not self._flusher:
             self._flusher.join()
         with self._lock:

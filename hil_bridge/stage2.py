@@ -20,6 +20,7 @@ aborted       by the operator: left ``running`` for the operator to judge — :f
 
 from __future__ import annotations
 
+import asyncio
 import math
 from collections.abc import Callable
 from pathlib import Path
@@ -43,13 +44,13 @@ def lap_log_path(log_dir: str | Path | None, trial_no: int,
     return Path(log_dir) / f"lap_{trial_no:03d}.{log_format}"
 
 
-def attach_lap_log(client, log_dir: str | Path | None, trial_no: int,
-                   log_format: str = "mcap") -> Path | None:
+async def attach_lap_log(client, log_dir: str | Path | None, trial_no: int,
+                         log_format: str = "mcap") -> Path | None:
     """Log everything on the bus from now on to trial n's log file (closing a previous one), so
     the file holds the θ write as well as the lap and replays on its own."""
     from hil_bridge.mdf_log import open_log
 
-    detach_lap_log(client)
+    await close_lap_log(client)
     path = lap_log_path(log_dir, trial_no, log_format)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -58,16 +59,19 @@ def attach_lap_log(client, log_dir: str | Path | None, trial_no: int,
     return path
 
 
-def detach_lap_log(client) -> None:
+async def close_lap_log(client) -> None:
+    """Stop logging to the lap's file and close it, on a worker thread: a close writes the
+    summary and syncs the file (an MF4 file is written whole), and the loop that drives the
+    car must run on meanwhile (on a slow disk it would withhold the heartbeat)."""
     log, client.log = client.log, None
     if log is not None:
-        log.close()
+        await asyncio.to_thread(log.close)
 
 
 async def write_trial(client, trial, *, log_dir: str | Path | None = None,
                       log_format: str = "mcap") -> Any:
     """Write the trial's θ to the ECU (logging from here on) and wait for the matching ack."""
-    attach_lap_log(client, log_dir, trial.number, log_format)
+    await attach_lap_log(client, log_dir, trial.number, log_format)
     return await client.write_params(np.asarray(trial.theta, dtype=float))
 
 
@@ -95,7 +99,7 @@ async def drive_trial(session, client, trial, *, log_dir: str | Path | None = No
         session.tell(trial.number, "invalid", note=f"lap error: {exc!r}")
         raise
     finally:
-        detach_lap_log(client)
+        await close_lap_log(client)  # the lap is on disk before the session records it
     return tell_result(session, trial.number, result), result
 
 

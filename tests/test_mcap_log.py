@@ -7,6 +7,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -199,16 +200,26 @@ def test_periodic_flush_bounds_the_loss_of_an_idle_writer(tmp_path):
     assert len(frames) == 250
 
 
-def test_lap_end_is_on_disk_before_close(tmp_path):
+def test_lap_end_is_on_disk_before_close_synced_by_the_writer_thread(tmp_path, monkeypatch):
     path = tmp_path / "lap.mcap"
     log = McapLogWriter(path, flush_interval_s=3600)
     for f in _frames(20):
         log.log_frame(f)
+    synced_on = []
+    fsync = os.fsync
+    monkeypatch.setattr(os, "fsync", lambda fd: (synced_on.append(threading.current_thread()),
+                                                 fsync(fd)))
     log.log_event(EventKind.LAP_END, {"cost": 0.2}, timestamp=5.0)
     try:
+        for _ in range(200):  # the writer thread, woken by the lap end, syncs within moments
+            if synced_on:
+                break
+            time.sleep(0.01)
         entries = list(McapLogReader(path).entries())  # read while the writer is still open
         assert len([e for e in entries if isinstance(e, can.Message)]) == 20
         assert entries[-1].kind is EventKind.LAP_END
+        # the caller (the loop that drives the lap) never waited for the disk
+        assert synced_on and threading.current_thread() not in synced_on
     finally:
         log.close()
 

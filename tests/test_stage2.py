@@ -33,6 +33,42 @@ async def test_a_long_gc_pass_during_the_lap_does_not_lose_the_heartbeat(
     assert len(long_gc_passes) >= 5 and max(long_gc_passes) < 0.1, long_gc_passes
 
 
+async def test_a_slow_disk_at_the_lap_end_does_not_withhold_the_heartbeat(
+    tmp_path: Path, monkeypatch
+) -> None:
+    """The lap log's sync at the lap end and its close run off the loop that drives the car: a
+    disk that takes 1.5 s per sync (slowed here, as a real slow disk cannot be had on demand)
+    would otherwise stop the loop past the heartbeat's 1 s lease, and the ECU would fall back."""
+    import os
+    import time
+
+    from hil_bridge.mcap_log import EventKind, McapLogReader
+
+    fsync = os.fsync
+
+    def slow_fsync(fd: int) -> None:
+        time.sleep(1.5)
+        fsync(fd)
+
+    monkeypatch.setattr(os, "fsync", slow_fsync)
+    with Session.create(tmp_path / "s.db", SessionConfig(scenario="nominal")) as session, \
+            open_embedded_bus("test-vehicle", time_scale=10.0) as bus:  # the real 0.2 s timeout
+        client = EcuClient(bus)
+        await client.start()
+        try:
+            trial = session.add_baseline("baseline-manual")
+            await write_trial(client, trial, log_dir=tmp_path)
+            told, result = await drive_trial(session, client, trial, log_dir=tmp_path)
+            health = client.health
+        finally:
+            await client.close()
+    assert result.status == "completed" and told.status == "completed", result.reason
+    assert health.heartbeats_skipped == 0 and health.ecu_mode == "NORMAL"
+    reader = McapLogReader(told.log_path)  # closed (and synced) before the session was told
+    assert [e.kind for e in reader.events()][-1] is EventKind.LAP_END
+    assert reader.report.complete
+
+
 async def test_a_lap_that_cannot_be_driven_is_told_invalid_not_left_running(tmp_path: Path):
     """A CAN error at ARM (here: the bus is gone) must not leave the trial ``running``."""
     import can

@@ -279,14 +279,14 @@ class ConsoleApp(App):
 
     async def _disconnect(self) -> None:
         """Close the client (it aborts a running lap), the lap log, the bus, the session."""
-        from hil_bridge.stage2 import detach_lap_log
+        from hil_bridge.stage2 import close_lap_log
 
         client, self.client, self._client_to_close = self._client_to_close, None, None
         if client is not None:
             try:
                 await client.close()
             finally:
-                detach_lap_log(client)
+                await close_lap_log(client)
         self._resources.close()
         self._proposer.close()
         if self.session is not None:

@@ -80,7 +80,7 @@ class BackgroundClient:
     @log.setter
     def log(self, writer: Any) -> None:
         """Swap the MCAP log between two frames of the client's loop, so that a log closed right
-        after the swap (``stage2.detach_lap_log``) is never written to again."""
+        after the swap (``stage2.close_lap_log``) is never written to again."""
 
         async def swap() -> None:
             self.client.log = writer
