@@ -342,6 +342,8 @@ class EcuClient:
         # what the ECU told us
         self._ecu_hb_at: float | None = None
         self._ecu_mode: int | None = None
+        self._ecu_fallbacks = 0  # times HB_ECU reported the mode turn to FALLBACK
+        self._fallbacks_at_write = 0  # ...when the confirmed set's write began
         self._ecu_set: int | None = None
         self._ecu_state: int | None = None
         self._ecu_faults: dict[str, int] = {}
@@ -582,7 +584,10 @@ class EcuClient:
                 waiter[1].set_result(signals)
         elif name == "HB_ECU":
             self._ecu_hb_at = now
-            self._ecu_mode = int(signals["mode"])
+            mode = int(signals["mode"])
+            if mode == EcuMode.FALLBACK and self._ecu_mode != EcuMode.FALLBACK:
+                self._ecu_fallbacks += 1
+            self._ecu_mode = mode
             self._ecu_set = int(signals["active_set_id"])
         elif name == "ECU_FAULT":
             code = _name(FaultCode, int(signals["fault_code"]))
@@ -664,6 +669,7 @@ class EcuClient:
         applied = quantise(physical.tolist())
         self._confirmed = None
         await self._heartbeat_restored("write")
+        self._fallbacks_at_write = self._ecu_fallbacks
         t0 = time.monotonic()
         if self.writer is not None:
             self._confirmed = await self._write_with_writer(applied, t0)
@@ -803,7 +809,9 @@ class EcuClient:
         ``on_sample(sample)`` is called on the event loop for every complete sample (keep it
         quick; if it raises, the lap is aborted and ends "error"). ``timeout`` (s, from START)
         ends the lap as "timeout" (and aborts it). Raises :class:`NoConfirmedSet` without a
-        confirmed set; everything that goes wrong during the lap is in the result's status.
+        confirmed set; everything that goes wrong during the lap is in the result's status. If
+        the ECU fell back since the write (the tool's heartbeat lapsed), it dropped the set: the
+        same θ is written again first, and a failure of that write raises as in write_params.
         """
         loop = self._require_started()
         if self._lap is not None:
@@ -811,6 +819,12 @@ class EcuClient:
         confirmed = self._confirmed
         if confirmed is None:
             raise NoConfirmedSet("no confirmed parameter set: write_params() must succeed first")
+        await self._heartbeat_restored("arm")
+        if self._ecu_fallbacks != self._fallbacks_at_write:
+            # the ECU fell back since the write and dropped the set (protocol §8): the tool's
+            # lapse, not the θ's doing, so the same θ is written again (a new set id)
+            self._event(EventKind.NOTE, {"rewrite_after_fallback": confirmed.set_id})
+            confirmed = await self.write_params(confirmed.theta)
         lap = _LapRun(
             recorder=LapRecorder(
                 set_id=confirmed.set_id, theta=confirmed.theta,
@@ -842,7 +856,6 @@ class EcuClient:
         return result
 
     async def _drive(self, lap: _LapRun, timeout: float | None) -> _End:
-        await self._heartbeat_restored("arm")
         self._event(EventKind.LAP_ARM, {"set_id": lap.set_id})
         t0 = time.monotonic()
         self._send_command(LapCommand.ARM, lap.set_id)

@@ -375,14 +375,16 @@ def test_importing_the_client_does_not_import_torch():
 
 async def test_a_stuck_event_loop_stops_the_heartbeat_and_the_ecu_falls_back():
     async with connected(heartbeat_timeout=0.2) as (client, car, _):  # the ECU's default
-        await client.write_params(GOOD)
+        written = await client.write_params(GOOD)
         time.sleep(1.4)  # noqa: ASYNC251 - the application blocks its own loop on purpose
         await asyncio.sleep(0.3)  # loop back: heartbeats resume, the ECU reports the fallback
         health = client.health
         assert health.heartbeats_skipped >= 1
-        assert car.ecu.active_set_id == 0  # the ECU applied its safe set
-        result = await client.run_lap()  # the confirmed set is gone on the ECU: it refuses
-    assert result.status == "error" and "NO_CONFIRMED_SET" in result.reason
+        assert car.ecu.active_set_id == 0  # the ECU applied its safe set and dropped ours
+        # the lap writes the same θ again (a new set id) rather than ARM a set the ECU dropped
+        result = await client.run_lap()
+    assert result.status == "completed", result.reason
+    assert result.set_id != written.set_id and client.confirmed.theta == written.theta
 
 
 async def test_a_heartbeat_lapsed_between_laps_costs_no_lap(tmp_path):
