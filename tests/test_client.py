@@ -373,7 +373,7 @@ def test_importing_the_client_does_not_import_torch():
     assert out.stdout.strip() == "False"
 
 
-async def test_a_stuck_event_loop_stops_the_heartbeat_and_the_ecu_falls_back():
+async def test_a_stuck_event_loop_makes_the_ecu_fall_back_and_the_lap_write_its_set_again():
     async with connected(heartbeat_timeout=0.2) as (client, car, _):  # the ECU's default
         written = await client.write_params(GOOD)
         time.sleep(1.4)  # noqa: ASYNC251 - the application blocks its own loop on purpose
@@ -388,9 +388,9 @@ async def test_a_stuck_event_loop_stops_the_heartbeat_and_the_ecu_falls_back():
 
 
 async def test_a_heartbeat_lapsed_between_laps_costs_no_lap(tmp_path):
-    """The loop stuck past the lease while no lap runs (between two laps): the
-    ECU falls back, and the write and ARM that follow at once must wait for the heartbeat to
-    bring it back to NORMAL, not be refused HEARTBEAT_LOST."""
+    """The loop stuck past the lease while no lap runs (between two laps): the ECU falls back,
+    and the write and ARM that follow at once must wait for the heartbeat to bring it back to
+    NORMAL, not be refused HEARTBEAT_LOST."""
     path = tmp_path / "lap.mcap"
     with McapLogWriter(path) as log:
         async with connected(heartbeat_timeout=0.2, sniff=True, log=log) as (client, _, sniff):

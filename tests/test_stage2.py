@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from contextlib import asynccontextmanager
 from pathlib import Path
 
 from hil_bridge.client import EcuClient
@@ -12,20 +13,27 @@ from tests.test_recorder import telemetry_signals
 from tuner.session import Session, SessionConfig
 
 
-async def test_a_long_gc_pass_during_the_lap_does_not_lose_the_heartbeat(
-    tmp_path: Path, long_gc_passes: list[float]
-) -> None:
-    """drive_trial (the console's and the demo's lap) freezes the heap before the lap."""
+@asynccontextmanager
+async def _baseline_written(tmp_path: Path, **car_options):
+    """A session, a started client on the simulated car, and the manual baseline written."""
     with Session.create(tmp_path / "s.db", SessionConfig(scenario="nominal")) as session, \
-            open_embedded_bus("test-vehicle", time_scale=10.0) as bus:
+            open_embedded_bus("test-vehicle", time_scale=10.0, **car_options) as bus:
         client = EcuClient(bus)
         await client.start()
         try:
             trial = session.add_baseline("baseline-manual")
             await write_trial(client, trial, log_dir=tmp_path)
-            told, result = await drive_trial(session, client, trial, log_dir=tmp_path)
+            yield session, client, trial, bus
         finally:
             await client.close()
+
+
+async def test_a_long_gc_pass_during_the_lap_does_not_lose_the_heartbeat(
+    tmp_path: Path, long_gc_passes: list[float]
+) -> None:
+    """drive_trial (the console's and the demo's lap) freezes the heap before the lap."""
+    async with _baseline_written(tmp_path) as (session, client, trial, _):
+        told, result = await drive_trial(session, client, trial, log_dir=tmp_path)
     assert result.status == "completed" and told.status == "completed", result.reason
     assert told.cost is not None and (tmp_path / f"lap_{trial.number:03d}.mcap").exists()
     assert (told.max_abs_e_y, told.max_abs_e_psi) == (result.max_abs_e_y, result.max_abs_e_psi)
@@ -51,17 +59,9 @@ async def test_a_slow_disk_at_the_lap_end_does_not_withhold_the_heartbeat(
         fsync(fd)
 
     monkeypatch.setattr(os, "fsync", slow_fsync)
-    with Session.create(tmp_path / "s.db", SessionConfig(scenario="nominal")) as session, \
-            open_embedded_bus("test-vehicle", time_scale=10.0) as bus:  # the real 0.2 s timeout
-        client = EcuClient(bus)
-        await client.start()
-        try:
-            trial = session.add_baseline("baseline-manual")
-            await write_trial(client, trial, log_dir=tmp_path)
-            told, result = await drive_trial(session, client, trial, log_dir=tmp_path)
-            health = client.health
-        finally:
-            await client.close()
+    async with _baseline_written(tmp_path) as (session, client, trial, _):  # the real 0.2 s
+        told, result = await drive_trial(session, client, trial, log_dir=tmp_path)
+        health = client.health
     assert result.status == "completed" and told.status == "completed", result.reason
     assert health.heartbeats_skipped == 0 and health.ecu_mode == "NORMAL"
     reader = McapLogReader(told.log_path)  # closed (and synced) before the session was told
@@ -74,22 +74,14 @@ async def test_a_lap_that_cannot_be_driven_is_told_invalid_not_left_running(tmp_
     import can
     import pytest
 
-    with Session.create(tmp_path / "s.db", SessionConfig(scenario="nominal")) as session, \
-            open_embedded_bus("test-vehicle", time_scale=10.0, heartbeat_timeout=1.0) as bus:
-        client = EcuClient(bus)
-        await client.start()
-        try:
-            trial = session.add_baseline("baseline-manual")
-            await write_trial(client, trial, log_dir=tmp_path)
+    async with _baseline_written(tmp_path, heartbeat_timeout=1.0) as (session, client, trial, bus):
 
-            def broken_send(*_args, **_kwargs):
-                raise can.CanOperationError("bus off")
+        def broken_send(*_args, **_kwargs):
+            raise can.CanOperationError("bus off")
 
-            bus.send = broken_send
-            with pytest.raises(Exception, match="bus off"):
-                await drive_trial(session, client, trial, log_dir=tmp_path)
-        finally:
-            await client.close()
+        bus.send = broken_send
+        with pytest.raises(Exception, match="bus off"):
+            await drive_trial(session, client, trial, log_dir=tmp_path)
         after = session.trial(trial.number)
     assert after.status == "invalid" and "bus off" in (after.note or "")
 
