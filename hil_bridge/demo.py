@@ -115,13 +115,13 @@ async def run_stage2(session, s: DemoSettings, proposer) -> None:
     (invalid telemetry, an abort for an external reason, a crash) is driven again: a pending
     trial as it is, an interrupted baseline as a new baseline trial, a lost proposal by the next
     proposal (the model did not learn from it, so it proposes that θ again)."""
-    from hil_bridge.client import EcuClient
+    from hil_bridge.background_client import BackgroundClient
     from hil_bridge.simulated_car import open_embedded_bus
 
     (s.out / "logs").mkdir(parents=True, exist_ok=True)
     await proposer.ready(WORKER_START_TIMEOUT_S)  # before the bus: the worker's start-up is heavy
     with open_embedded_bus(scenario=CAR_SCENARIO, time_scale=s.time_scale) as bus:
-        client = EcuClient(bus)
+        client = BackgroundClient(bus)  # its loop never waits for the session's disk writes
         await client.start()
         try:
             for t in session.trials():  # written but never driven before the crash

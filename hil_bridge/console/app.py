@@ -7,7 +7,7 @@ The steps themselves — write θ, drive a lap, tell the outcome, resolve an abo
 
 Threads: Textual's event loop runs the UI and every session call (SQLite connections stay in
 the thread that opened them). The ECU client runs on a loop of its own
-(:class:`~hil_bridge.console.background.BackgroundClient`), so a slow render never delays the
+(:class:`~hil_bridge.background_client.BackgroundClient`), so a slow render never delays the
 heartbeat; the model fit runs in a worker process, stage 1 (before the bus is opened) in a
 thread worker. Abort is sent from the key handler
 itself (``abort_now``), never queued behind a worker.
@@ -31,7 +31,7 @@ from textual.widgets import Static
 from textual.worker import WorkerCancelled, WorkerFailed
 
 from dbc.lap_contract import DT
-from hil_bridge.console.background import BackgroundClient
+from hil_bridge.background_client import BackgroundClient
 from hil_bridge.console.screens import (
     BaselineScreen,
     ConfirmWriteScreen,

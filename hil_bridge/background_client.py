@@ -1,11 +1,13 @@
-"""Work the console keeps off its UI event loop: the ECU client, and the model fit.
+"""The ECU client on an event loop of its own, for applications whose loop does other work.
 
-Textual renders on its event loop, and one screen update with live plots can take tens of
-milliseconds (more on a loaded machine). The ECU drops to its safe set when the tool's
-heartbeat is late by 200 ms, so the client must never wait for a render: it runs on an event
-loop of its own in a background thread (:class:`BackgroundClient`), like
-:class:`hil_bridge.client.SyncEcuClient`, but awaitable from the UI's loop. Abort still goes
-straight out from the caller's thread (``EcuClient.abort_now`` is thread-safe).
+The console renders on Textual's event loop (one screen update with live plots can take tens
+of milliseconds, more on a loaded machine), and the headless demo's loop writes the session
+(SQLite commits synced to disk) between laps. The ECU drops to its safe set when the tool's
+heartbeat is late by 200 ms, and the heartbeat stops when the client's loop is stuck for its
+1 s lease, so the client must never wait for a render or a disk: it runs on an event loop of
+its own in a background thread (:class:`BackgroundClient`), like
+:class:`hil_bridge.client.SyncEcuClient`, but awaitable from the application's loop. Abort
+still goes straight out from the caller's thread (``EcuClient.abort_now`` is thread-safe).
 
 The model fit runs in a worker process: :class:`hil_bridge.proposer_process.PrecomputedProposer`.
 """
@@ -21,13 +23,13 @@ from dbc import AbortReason
 
 T = TypeVar("T")
 
-#: Longest the UI thread waits for the client's loop to take a log hand-over (it takes ~ms).
+#: Longest the application's thread waits for the client's loop to take a log hand-over (~ms).
 _HANDOVER_TIMEOUT_S = 2.0
 
 
 class BackgroundClient:
     """An :class:`~hil_bridge.client.EcuClient` on its own loop thread, awaitable from another
-    loop. Offers what :mod:`hil_bridge.stage2` and the console use: ``write_params``,
+    loop. Offers what :mod:`hil_bridge.stage2`, the console and the demo use: ``write_params``,
     ``run_lap``, ``abort``, ``log``, ``health``, ``confirmed``. ``on_sample`` callbacks of
     ``run_lap`` run in the client's thread. Cancelling an awaiting ``run_lap`` cancels the lap
     (the client then aborts it with reason SHUTDOWN)."""
@@ -37,7 +39,7 @@ class BackgroundClient:
 
         self.client = EcuClient(bus, **client_kwargs)
         self._loop = asyncio.new_event_loop()
-        self._thread = threading.Thread(target=self._loop.run_forever, name="hil-console-ecu",
+        self._thread = threading.Thread(target=self._loop.run_forever, name="hil-ecu-client-loop",
                                         daemon=True)
         self._thread.start()
         self._closed = False
