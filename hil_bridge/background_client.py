@@ -5,9 +5,10 @@ of milliseconds, more on a loaded machine), and the headless demo's loop writes 
 (SQLite commits synced to disk) between laps. The ECU drops to its safe set when the tool's
 heartbeat is late by 200 ms, and the heartbeat stops when the client's loop is stuck for its
 1 s lease, so the client must never wait for a render or a disk: it runs on an event loop of
-its own in a background thread (:class:`BackgroundClient`), like
-:class:`hil_bridge.client.SyncEcuClient`, but awaitable from the application's loop. Abort
-still goes straight out from the caller's thread (``EcuClient.abort_now`` is thread-safe).
+its own in a background thread (:class:`BackgroundClient`). It is
+:class:`hil_bridge.client.SyncEcuClient` made awaitable from the application's loop (both run
+on a :class:`~hil_bridge.client.ClientLoopThread`). Abort still goes straight out from the
+caller's thread (``EcuClient.abort_now`` is thread-safe).
 
 The model fit runs in a worker process: :class:`hil_bridge.proposer_process.PrecomputedProposer`.
 """
@@ -15,7 +16,6 @@ The model fit runs in a worker process: :class:`hil_bridge.proposer_process.Prec
 from __future__ import annotations
 
 import asyncio
-import threading
 from collections.abc import Coroutine
 from typing import Any, TypeVar
 
@@ -35,17 +35,14 @@ class BackgroundClient:
     (the client then aborts it with reason SHUTDOWN)."""
 
     def __init__(self, bus: Any, **client_kwargs: Any) -> None:
-        from hil_bridge.client import EcuClient
+        from hil_bridge.client import ClientLoopThread, EcuClient
 
         self.client = EcuClient(bus, **client_kwargs)
-        self._loop = asyncio.new_event_loop()
-        self._thread = threading.Thread(target=self._loop.run_forever, name="hil-ecu-client-loop",
-                                        daemon=True)
-        self._thread.start()
+        self._runner = ClientLoopThread()
         self._closed = False
 
     def _on_loop(self, coro: Coroutine[Any, Any, T]) -> asyncio.Future[T]:
-        return asyncio.wrap_future(asyncio.run_coroutine_threadsafe(coro, self._loop))
+        return asyncio.wrap_future(self._runner.submit(coro))
 
     async def start(self) -> None:
         await self._on_loop(self.client.start())
@@ -58,9 +55,7 @@ class BackgroundClient:
         try:
             await self._on_loop(self.client.close())
         finally:
-            self._loop.call_soon_threadsafe(self._loop.stop)
-            await asyncio.to_thread(self._thread.join, 5.0)
-            self._loop.close()
+            await asyncio.to_thread(self._runner.stop)
 
     async def write_params(self, theta_normalised: Any) -> Any:
         return await self._on_loop(self.client.write_params(theta_normalised))
@@ -87,10 +82,10 @@ class BackgroundClient:
         async def swap() -> None:
             self.client.log = writer
 
-        if self._closed or not self._thread.is_alive():
+        if self._closed or not self._runner.alive:
             self.client.log = writer
             return
-        asyncio.run_coroutine_threadsafe(swap(), self._loop).result(_HANDOVER_TIMEOUT_S)
+        self._runner.submit(swap()).result(_HANDOVER_TIMEOUT_S)
 
     @property
     def health(self) -> Any:

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import asyncio
 import collections
+import concurrent.futures
 import copy
 import enum
 import math
@@ -947,9 +948,37 @@ class EcuClient:
         )
 
 
+class ClientLoopThread:
+    """An event loop run forever in a daemon thread of its own: where the client lives for a
+    caller whose own thread does other work (a script computing, another loop rendering or
+    writing to disk), so that its heartbeat never waits for that work. Used by
+    :class:`SyncEcuClient` and :class:`hil_bridge.background_client.BackgroundClient`."""
+
+    def __init__(self) -> None:
+        self.loop = asyncio.new_event_loop()
+        self._thread = threading.Thread(target=self.loop.run_forever, name="hil-ecu-client",
+                                        daemon=True)
+        self._thread.start()
+
+    def submit(self, coro: Coroutine[Any, Any, T]) -> concurrent.futures.Future[T]:
+        """Run ``coro`` on the loop; from any other thread."""
+        return asyncio.run_coroutine_threadsafe(coro, self.loop)
+
+    @property
+    def alive(self) -> bool:
+        return self._thread.is_alive()
+
+    def stop(self) -> None:
+        """Stop the loop, wait (up to 5 s) for its thread, close the loop. Blocks."""
+        self.loop.call_soon_threadsafe(self.loop.stop)
+        self._thread.join(5.0)
+        self.loop.close()
+
+
 class SyncEcuClient:
     """Blocking facade over :class:`EcuClient` for scripts: the client lives on an event loop
-    in a background thread, so heartbeats keep going while the script computes.
+    in a background thread (:class:`ClientLoopThread`), so heartbeats keep going while the
+    script computes.
 
     ``on_sample`` callbacks run in that background thread. :meth:`abort` may be called from any
     thread (e.g. a signal handler or a UI thread) while :meth:`run_lap` blocks another.
@@ -957,18 +986,15 @@ class SyncEcuClient:
 
     def __init__(self, bus: can.BusABC, **kwargs: Any) -> None:
         self.client = EcuClient(bus, **kwargs)
-        self._loop = asyncio.new_event_loop()
-        self._thread = threading.Thread(
-            target=self._loop.run_forever, name="hil-ecu-client", daemon=True
-        )
-        self._thread.start()
+        self._runner = ClientLoopThread()
+        self._loop = self._runner.loop
         self._closed = False
 
     def _call(self, coro: Coroutine[Any, Any, T]) -> T:
         if self._closed:
             coro.close()
             raise ClientStateError("SyncEcuClient is closed")
-        return asyncio.run_coroutine_threadsafe(coro, self._loop).result()
+        return self._runner.submit(coro).result()
 
     def start(self) -> SyncEcuClient:
         self._call(self.client.start())
@@ -981,9 +1007,7 @@ class SyncEcuClient:
             self._call(self.client.close())
         finally:
             self._closed = True
-            self._loop.call_soon_threadsafe(self._loop.stop)
-            self._thread.join(5.0)
-            self._loop.close()
+            self._runner.stop()
 
     def write_params(self, theta_normalised: Sequence[float]) -> WriteResult:
         return self._call(self.client.write_params(theta_normalised))
@@ -994,9 +1018,7 @@ class SyncEcuClient:
         on_sample: Callable[[Sample], object] | None = None,
         timeout: float | None = None,
     ) -> LapResult:
-        future = asyncio.run_coroutine_threadsafe(
-            self.client.run_lap(on_sample=on_sample, timeout=timeout), self._loop
-        )
+        future = self._runner.submit(self.client.run_lap(on_sample=on_sample, timeout=timeout))
         try:
             return future.result()
         except KeyboardInterrupt:
