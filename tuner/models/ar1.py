@@ -109,6 +109,7 @@ from gpytorch.means import Mean
 from gpytorch.mlls import ExactMarginalLogLikelihood
 from gpytorch.priors import GammaPrior, NormalPrior, Prior
 from linear_operator.operators import DiagLinearOperator
+from numpy.linalg import LinAlgError
 from torch import Tensor
 
 from tuner.models._common import (
@@ -132,6 +133,7 @@ from tuner.models._common import (
     refine_map,
     sample_gamma,
 )
+from tuner.models.hf_stage_likelihood import HFStageLikelihood
 from tuner.models.sfgp import fit_sfgp_cached
 
 RHO_PRIOR = (1.0, 1.0)  # Normal(mean, std)
@@ -555,50 +557,17 @@ def _fit_hf_stage(
     optimised (default: the cold ``_hf_starts``, each screened). Returned: "beta" (β₀), "slope"
     (β, zeros without the trend), "profile" (−log likelihood at β̂ plus the priors, for choosing
     between the two means) and "params" (the optimum, packed)."""
-    n = y.shape[0]
     ls_prior = lengthscale_prior_for("auto", d)
     var_prior = GammaPrior(*HF_DELTA_VARIANCE_PRIOR)
-    (rho_m, rho_s), (va, vb) = HF_RHO_PRIOR, HF_DELTA_VARIANCE_PRIOR
-    ls_loc, ls_scale = float(ls_prior.loc), float(ls_prior.scale)
-    lo, hi = noise_bounds
-    r2 = _sq_dists(Xh)  # [d, n, n]
-    ones = torch.ones(n, dtype=DTYPE)
-    eye = torch.eye(n, dtype=DTYPE)
-    H = torch.cat([ones[:, None], Xh], -1) if trend else None  # the trend's basis
-
-    def unpack(p: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-        rho, log_s2, log_ls, u = p[0], p[1], p[2 : 2 + d], p[2 + d]
-        return rho, log_s2.exp(), log_ls.exp(), lo + (hi - lo) * torch.sigmoid(u)
-
-    def objective(p: Tensor) -> tuple[Tensor, Tensor]:
-        rho, s2, ls, noise = unpack(p)
-        V = rho**2 * cov + s2 * _matern52(r2, ls) + (noise + JITTER) * eye
-        L = torch.linalg.cholesky(V)
-        a = y - rho * mu
-        if trend:  # the general restricted likelihood; the branch below is its p = 1 case
-            Vi = torch.cholesky_solve(torch.cat([a[:, None], H], -1), L)  # V⁻¹a, V⁻¹H
-            HVH, HVa = H.T @ Vi[:, 1:], H.T @ Vi[:, 0]
-            beta = torch.linalg.solve(HVH, HVa)
-            quad = a @ Vi[:, 0] - beta @ HVa  # (a − Hβ)ᵀ V⁻¹ (a − Hβ)
-            log_det_h = torch.logdet(HVH)
-        else:  # written out so that fits below the threshold stay bit for bit as before
-            Vi = torch.cholesky_solve(torch.stack([a, ones], -1), L)  # [n, 2]: V⁻¹a, V⁻¹1
-            s11 = ones @ Vi[:, 1]
-            beta = (ones @ Vi[:, 0]) / s11
-            quad = a @ Vi[:, 0] - beta**2 * s11  # (a − β1)ᵀ V⁻¹ (a − β1)
-            log_det_h = torch.log(s11)
-        log_det_v = 2.0 * torch.log(torch.diagonal(L)).sum()
-        nll = 0.5 * (quad + log_det_v + log_det_h)
-        profile = 0.5 * (quad + log_det_v)  # −log likelihood at β = β̂ (for choosing a mean)
-        # negative log priors up to constants (hand-written: torch.distributions cost more than
-        # the n_HF × n_HF algebra): Normal on ρ, Gamma on s², LogNormal on the lengthscales
-        log_ls = p[2 : 2 + d]
-        nlp = (
-            0.5 * ((rho - rho_m) / rho_s) ** 2
-            - (va - 1.0) * p[1] + vb * s2
-            + (log_ls + (log_ls - ls_loc) ** 2 / (2.0 * ls_scale**2)).sum()
-        )
-        return nll + nlp, (beta, profile + nlp)
+    objective = HFStageLikelihood(
+        Xh.numpy(), y.numpy(), mu.numpy(), cov.numpy(),
+        trend=trend,
+        rho_prior=HF_RHO_PRIOR,
+        variance_prior=HF_DELTA_VARIANCE_PRIOR,
+        lengthscale_prior=(float(ls_prior.loc), float(ls_prior.scale)),
+        noise_bounds=noise_bounds,
+        jitter=JITTER,
+    )
 
     # Cheap schedule as in fit_with_restarts: every start a few iterations, the best polished.
     if starts is None:  # cold: every start a few iterations
@@ -613,18 +582,15 @@ def _fit_hf_stage(
     polished = _minimise(objective, best[1], maxiter)
     if polished is not None and polished[0] <= best[0]:
         best = polished
-    p = torch.as_tensor(best[1], dtype=DTYPE)
-    with torch.no_grad():
-        _, (beta, profile) = objective(p)
-        rho, s2, ls, noise = unpack(p)
-    coef = beta.reshape(-1)  # β₀ (and β with the trend)
+    _, _, beta, profile = objective.evaluate(best[1])
+    rho, s2, ls, noise = objective.unpack(best[1])
     return {
-        "rho": float(rho),
-        "outputscale": s2.detach(),
-        "lengthscale": ls.detach(),
-        "noise": noise.detach(),
-        "beta": float(coef[0]),
-        "slope": coef[1:] if trend else torch.zeros(d, dtype=DTYPE),
+        "rho": rho,
+        "outputscale": torch.tensor(s2, dtype=DTYPE),
+        "lengthscale": torch.as_tensor(ls, dtype=DTYPE),
+        "noise": torch.tensor(noise, dtype=DTYPE),
+        "beta": float(beta[0]),
+        "slope": torch.as_tensor(beta[1:] if trend else np.zeros(d), dtype=DTYPE),
         "neg_log_posterior": best[0],
         "profile": float(profile),
         "params": best[1],
@@ -674,44 +640,31 @@ def _hf_starts(
     return starts
 
 
-def _value(objective, p: np.ndarray) -> float:
+def _value(objective: HFStageLikelihood, p: np.ndarray) -> float:
     """The objective at p, inf where it cannot be evaluated (not PD)."""
     try:
-        with torch.no_grad():
-            value, _ = objective(torch.tensor(p, dtype=DTYPE))
-    except (RuntimeError, ValueError):
+        value, *_ = objective.evaluate(p)
+    except (LinAlgError, ValueError):
         return math.inf
-    return float(value)
+    return value
 
 
-def _minimise(objective, p0: np.ndarray, maxiter: int) -> tuple[float, np.ndarray] | None:
+def _minimise(
+    objective: HFStageLikelihood, p0: np.ndarray, maxiter: int
+) -> tuple[float, np.ndarray] | None:
     from scipy.optimize import minimize
 
     def f(p: np.ndarray) -> tuple[float, np.ndarray]:
-        t = torch.tensor(p, dtype=DTYPE, requires_grad=True)
         try:
-            value, _ = objective(t)
-        except (RuntimeError, ValueError):  # not PD at an extreme point: reject the step
+            value, grad = objective(p)
+        except (LinAlgError, ValueError):  # not PD at an extreme point: reject the step
             return 1e10, np.zeros_like(p)
-        (grad,) = torch.autograd.grad(value, t)
-        return value.item(), grad.detach().numpy().copy()
+        return (value, grad) if math.isfinite(value) else (1e10, np.zeros_like(p))
 
     bounds = [(-10.0, 10.0), (-12.0, 6.0)] + [(-4.0, 5.0)] * (len(p0) - 3) + [(-12.0, 12.0)]
     try:
         res = minimize(f, p0, jac=True, method="L-BFGS-B", bounds=bounds,
                        options={"maxiter": maxiter, "ftol": FTOL})
-    except (RuntimeError, ValueError):
+    except (LinAlgError, ValueError):
         return None
     return (float(res.fun), res.x) if np.isfinite(res.fun) and res.fun < 1e9 else None
-
-
-def _sq_dists(X: Tensor) -> Tensor:
-    """Per-dimension squared differences [d, n, n]."""
-    diff = X.unsqueeze(-2) - X.unsqueeze(-3)  # [n, n, d]
-    return diff.pow(2).permute(2, 0, 1)
-
-
-def _matern52(r2: Tensor, ls: Tensor) -> Tensor:
-    r = (r2 / ls.pow(2).view(-1, 1, 1)).sum(0).clamp_min(1e-30).sqrt()
-    s5r = math.sqrt(5.0) * r
-    return (1.0 + s5r + s5r.pow(2) / 3.0) * torch.exp(-s5r)
