@@ -114,7 +114,8 @@ async def run_stage2(session, s: DemoSettings, proposer) -> None:
     proposals have one (completed or failed). A lap lost to anything but the controller
     (invalid telemetry, an abort for an external reason, a crash) is driven again: a pending
     trial as it is, an interrupted baseline as a new baseline trial, a lost proposal by the next
-    proposal (the model did not learn from it, so it proposes that θ again)."""
+    proposal (the model did not learn from it and the session seeds it by its data, so it is
+    that θ again)."""
     from hil_bridge.background_client import BackgroundClient
     from hil_bridge.simulated_car import open_embedded_bus
 

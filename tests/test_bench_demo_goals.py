@@ -18,7 +18,10 @@ def test_the_session_without_the_bus_is_the_demos_session(tmp_path, capsys):
                  "--laps", "1", "--json"]) == 0
     summary = json.loads(capsys.readouterr().out)
     with Session.open(out / "session.db", readonly=True) as s:
-        lf, demo = s.lf_dataset(), s.trials()
+        lf = s.lf_dataset()
+        # a lap lost on the bus (a stall of the shared host) is driven again on the same θ: the
+        # session seeds proposals by their data, so the laps with outcomes are the comparison
+        demo = [t for t in s.trials() if t.status in ("completed", "failed")]
     res = run_demo_goals([0], 1, 0.2, lambda seed: lf)
     row = res["runs"][0]
     assert [t.kind for t in demo] == ["baseline-manual", "baseline-sim", "proposal"]

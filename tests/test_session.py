@@ -138,13 +138,17 @@ def test_no_proposal_while_a_lap_is_running_or_a_baseline_is_open(session):
     assert session.propose().number == b.number + 1
 
 
-def test_seed_per_trial_is_config_seed_plus_trial_number(session, proposer):
+def test_the_seed_counts_the_model_data_so_a_lost_lap_is_proposed_again(session, proposer):
     drive(session, "completed", cost=0.3)
     session.add_baseline("baseline-manual")
     session.tell(2, "abandoned", note="driver break")
-    drive(session, "completed", cost=0.25)
-    assert [c["seed"] for c in proposer.calls] == [101, 103]
-    assert [t.seed for t in session.trials()] == [101, None, 103]
+    lost = drive(session, "abandoned", note="traffic on the track")
+    again = drive(session, "completed", cost=0.25)
+    after = session.propose()
+    # trial 4 was driven with the same data as the lost trial 3: the same seed, so the same θ
+    assert [c["seed"] for c in proposer.calls] == [101, 102, 102, 103]
+    assert again.theta == lost.theta and after.theta != again.theta
+    assert [t.seed for t in session.trials()] == [101, None, 102, 102, 103]
 
 
 def test_mark_running_needs_a_pending_trial_and_records_log_path(session):
@@ -435,8 +439,8 @@ def test_a_lap_running_when_the_process_was_killed_becomes_interrupted(tmp_path,
         [t] = s.trials()
         assert t.status == "interrupted" and t.log_path == "lap.mcap" and t.finished_at
         assert s.training_data()[2].shape == (0, 6)
-        nxt = s.propose()
-        assert nxt.number == 2 and nxt.seed == 5 + 2
+        nxt = s.propose()  # nothing was learnt from the interrupted lap: its θ again
+        assert nxt.number == 2 and nxt.seed == t.seed and nxt.theta == t.theta
 
 
 # ------------------------------------------------------------------ the file

@@ -27,8 +27,10 @@ on the same car, so completed/failed baselines ARE training data — discarding 
 waste the most expensive data there is. The paper reports them separately for comparison; the
 ``kind`` column keeps them apart for that.
 
-Seeds: the proposer for trial n gets ``config.seed + n``, so a session replayed from the same data
-proposes the same θ.
+Seeds: a proposal made with m HF observations in the model data gets ``config.seed + m + 1``
+(trial m + 1's number when no lap was lost), so a session replayed from the same data proposes the
+same θ, and a proposal after a lost lap (abandoned, interrupted, invalid: no new data) is that
+lap's θ again rather than a re-roll of the acquisition optimiser's restarts.
 """
 
 from __future__ import annotations
@@ -411,9 +413,9 @@ class Session:
 
     def proposal_request(self) -> ProposalRequest:
         """What the next proposal is computed from: the training data, the model options, and
-        the seed ``config.seed + n`` of trial n. :meth:`propose` calls the proposer with exactly
-        this; a caller that precomputes the proposal elsewhere (the console's worker process)
-        must use it too."""
+        the seed ``config.seed + m + 1`` for m HF observations (module docstring). :meth:`propose`
+        calls the proposer with exactly this; a caller that precomputes the proposal elsewhere
+        (the console's worker process) must use it too."""
         X_lf, Y_lf, X_hf, Y_hf = self.training_data()
         number = self._next_number()
         c = self.config
@@ -422,7 +424,7 @@ class Session:
             G_lf, G_hf = self.feasibility_data()
             feas = {"G_lf": G_lf, "G_hf": G_hf, "p_min": c.p_min}
         return ProposalRequest(number, X_lf, Y_lf, X_hf, Y_hf, kind=c.model_kind,
-                               acquisition=c.acquisition, seed=c.seed + number,
+                               acquisition=c.acquisition, seed=c.seed + len(Y_hf) + 1,
                                bounds=self.search_bounds(), **feas)
 
     def search_bounds(self) -> np.ndarray | None:
