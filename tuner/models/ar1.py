@@ -12,7 +12,8 @@ one; two ways of fitting the hyperparameters (``prior=``):
    the LF set is fixed, so this fit is memoised per process (``fit_sfgp_cached``).
 2. ρ, δ (variance, lengthscales) and the HF noise on the HF data given the LF posterior at the HF
    points — y_H ~ N(ρ·μ_L + β, ρ²·Σ_L + k_δ + σ²) — with β (δ's mean) integrated out under a flat
-   prior (restricted likelihood). Matrices are n_HF × n_HF, so a handful of restarts is cheap.
+   prior (restricted likelihood; ``HFStageLikelihood``, in NumPy with its closed-form gradient).
+   Matrices are n_HF × n_HF, so a handful of restarts is cheap.
    From 3·(d + 1) HF points (``LINEAR_DELTA_MIN_HF_PER_COEF``) the stage is also fitted with δ's
    mean a linear trend β₀ + βᵀx, integrated out the same way (Kennedy & O'Hagan's regression
    mean), and the trend is kept if BIC prefers it (plug-in likelihood, ½·ln n_HF per extra
