@@ -987,7 +987,6 @@ class SyncEcuClient:
     def __init__(self, bus: can.BusABC, **kwargs: Any) -> None:
         self.client = EcuClient(bus, **kwargs)
         self._runner = ClientLoopThread()
-        self._loop = self._runner.loop
         self._closed = False
 
     def _call(self, coro: Coroutine[Any, Any, T]) -> T:

@@ -646,7 +646,7 @@ def test_a_stuck_bridge_is_beaten_for_by_the_kernel_only_for_its_lease(
         lap = pool.submit(client.run_lap, timeout=LAP_WALL_LIMIT_S)
         running = watch.wait_for("LAP_STATUS", since=t0, state=LapState.RUNNING)
         watch.wait_for("TELEM_TRACKING", after=running, sample_counter=100)
-        client._loop.call_soon_threadsafe(block_the_loop)
+        client._runner.loop.call_soon_threadsafe(block_the_loop)
         aborted = watch.wait_for("LAP_STATUS", after=running, state=LapState.ABORTED,
                                  timeout=WAIT_S + block_s)
         fallback = watch.wait_for("HB_ECU", after=aborted, mode=EcuMode.FALLBACK)

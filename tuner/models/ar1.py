@@ -559,7 +559,6 @@ def _fit_hf_stage(
     (β, zeros without the trend), "profile" (−log likelihood at β̂ plus the priors, for choosing
     between the two means) and "params" (the optimum, packed)."""
     ls_prior = lengthscale_prior_for("auto", d)
-    var_prior = GammaPrior(*HF_DELTA_VARIANCE_PRIOR)
     objective = HFStageLikelihood(
         Xh.numpy(), y.numpy(), mu.numpy(), cov.numpy(),
         trend=trend,
@@ -572,7 +571,7 @@ def _fit_hf_stage(
 
     # Cheap schedule as in fit_with_restarts: every start a few iterations, the best polished.
     if starts is None:  # cold: every start a few iterations
-        starts = _hf_starts(y, mu, d, ls_prior, var_prior, seed)
+        starts = _hf_starts(y, mu, d, ls_prior, seed)
         screened = [_minimise(objective, p0, SCREEN_MAXITER) for p0 in starts]
     else:  # warm: only the best-valued start goes on
         screened = [(_value(objective, p0), p0) for p0 in starts]
@@ -618,13 +617,10 @@ def _regression_start(p: np.ndarray, rho: float, resid: Tensor) -> np.ndarray:
     return s
 
 
-def _hf_starts(
-    y: Tensor, mu: Tensor, d: int, ls_prior: Prior, var_prior: GammaPrior, seed: int | None
-) -> list[np.ndarray]:
+def _hf_starts(y: Tensor, mu: Tensor, d: int, ls_prior: Prior, seed: int | None) -> list[np.ndarray]:
     """Prior modes with ρ = 1; with ≥ 3 HF points also ρ from regressing y on μ_L; then random."""
     mode_ls = math.log(prior_mode(ls_prior))
-    a, b = float(var_prior.concentration), float(var_prior.rate)
-    mode_s2 = math.log(max(gamma_mode(a, b), 1e-3))
+    mode_s2 = math.log(max(gamma_mode(*HF_DELTA_VARIANCE_PRIOR), 1e-3))
     base = np.concatenate([[1.0, mode_s2], np.full(d, mode_ls), [0.0]])
     starts = [base]
     n = y.shape[0]
